@@ -59,6 +59,12 @@ def decode_array(obj, field: str, *, dtypes=None, ndim=None, shape=None) -> np.n
         raise ProtocolError(f"{field}.shape", f"expected a list of integers, got {dims!r}")
     if len(dims) > MAX_DIMS or any(d < 0 for d in dims):
         raise ProtocolError(f"{field}.shape", f"expected at most {MAX_DIMS} non-negative dims, got {list(dims)}")
+    # Each dim on its own is capped too: with a zero elsewhere the product stays small, yet numpy
+    # refuses (ValueError) or overflows on a dim beyond its index range.
+    if any(d > MAX_ARRAY_BYTES for d in dims):
+        raise ProtocolError(f"{field}.shape", f"dims must be at most {MAX_ARRAY_BYTES}, got {list(dims)}")
+    if ndim is None and shape is not None:
+        ndim = len(shape)
     if ndim is not None and len(dims) != ndim:
         raise ProtocolError(f"{field}.shape", f"expected {ndim} dims, got {list(dims)}")
     if shape is not None:

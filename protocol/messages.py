@@ -20,6 +20,7 @@ from protocol.timecode import Timecode
 PROTOCOL_VERSION = (1, 0)
 MAX_MESSAGE_BYTES = 2 * MAX_ARRAY_BYTES
 VERTEX_ENCODINGS = ("f32", "f16", "pca")
+TOP_LEVEL_KEYS = ("topic", "hdr", "body")
 _U64 = (0, 2**64 - 1)
 _I64 = (-(2**63), 2**63 - 1)
 
@@ -160,9 +161,11 @@ def _header_to_wire(h: Header) -> dict:
 
 def _body_to_wire(m: Message) -> dict:
     if isinstance(m, Frame):  # Preview too
+        if np.asarray(m.image).dtype != np.uint8:
+            raise ProtocolError("body.image.dtype", f"images travel as u8, got {np.asarray(m.image).dtype}")
         return {"image": encode_array(m.image), "crop": list(m.crop), "src_size": list(m.source_size), "take": m.take}
     if isinstance(m, VertexFrame):
-        return {"data": encode_array(m.data), "solve_ns": m.solve_ns, "t_pub_ns": m.t_publish_ns, "model": m.model_id,
+        return {"data": encode_array(_vertex_payload(m)), "solve_ns": m.solve_ns, "t_pub_ns": m.t_publish_ns, "model": m.model_id,
                 "topo": m.topology_hash, "src_stream": m.source_stream, "src_seq": m.source_seq,
                 "conf": None if m.confidence is None else float(m.confidence)}
     if isinstance(m, Heartbeat):
@@ -184,6 +187,20 @@ def _body_to_wire(m: Message) -> dict:
     if isinstance(m, ErrorReply):
         return {"code": m.code, "message": m.message}
     raise TypeError(f"not a protocol message: {type(m).__name__}")
+
+
+def _vertex_payload(m: VertexFrame) -> np.ndarray:
+    """The array exactly as the topic says it travels: a producer may hand f32 vertices to an f16 frame."""
+    if m.encoding not in VERTEX_ENCODINGS:
+        raise ProtocolError("encoding", f"expected one of {list(VERTEX_ENCODINGS)}, got {m.encoding!r}")
+    data = np.asarray(m.data)
+    if m.encoding == "pca":
+        if data.ndim != 1:
+            raise ProtocolError("body.data.shape", f"pca coefficients must be 1-D (K,), got {list(data.shape)}")
+        return data.astype("<f4", copy=False)
+    if data.ndim != 2 or data.shape[1] != 3:
+        raise ProtocolError("body.data.shape", f"vertices must be V x 3, got {list(data.shape)}")
+    return data.astype("<f4" if m.encoding == "f32" else "<f2", copy=False)
 
 
 def encode(message: Message) -> bytes:
@@ -250,6 +267,15 @@ def _str_map(obj, path) -> dict[str, str]:
     return dict(obj)
 
 
+def _stats_map(stats: dict) -> dict:
+    for key, value in stats.items():
+        if not isinstance(key, str):
+            raise ProtocolError("body.stats", f"keys must be strings, got {key!r}")
+        if not isinstance(value, bool | int | float | str):
+            raise ProtocolError(f"body.stats.{key}", f"expected a number, boolean or string, got {type(value).__name__}")
+    return dict(stats)
+
+
 def _frame_body(cls, header, b):
     image = decode_array(_get(b, "image", "body", dict), "body.image", dtypes={"u8"})
     if image.ndim not in (2, 3) or (image.ndim == 3 and image.shape[2] not in (1, 3)):
@@ -295,7 +321,7 @@ def _describe_body(header, b):
                          _get(b, "units", "body", str), tris, rest, basis, mean, mask,
                          _int_list(b, "crop", "body", 4), _int_list(b, "src_size", "body", 2),
                          _int_list(b, "input_hw", "body", 2), regions, encodings,
-                         _str_map(b.get("meta", {}), "body.meta"))
+                         _str_map(_get(b, "meta", "body", dict, optional=True, default={}), "body.meta"))
 
 
 def _decode_body(topic: str, header: Header, b: dict) -> Message:
@@ -310,7 +336,7 @@ def _decode_body(topic: str, header: Header, b: dict) -> Message:
     if topic == DescribeReply.TOPIC:
         return _describe_body(header, b)
     if topic == StatsReply.TOPIC:
-        return StatsReply(header, _get(b, "stats", "body", dict))
+        return StatsReply(header, _stats_map(_get(b, "stats", "body", dict)))
     if topic == Pong.TOPIC:
         return Pong(header, _get(b, "node", "body", str))
     if topic == ErrorReply.TOPIC:
@@ -331,9 +357,16 @@ def decode(data: bytes | memoryview) -> Message:
         raise ProtocolError("message", f"not a valid msgpack message ({type(error).__name__}: {error})") from None
     if not isinstance(obj, dict):
         raise ProtocolError("message", f"expected a msgpack map, got {type(obj).__name__}")
-    topic = _get(obj, "topic", "message", str)
-    header = _header_from_wire(obj.get("hdr"))
-    body = obj.get("body")
+    # Exactly these three keys in this order: anything else would never match a subscription prefix,
+    # so a writer that sends it is broken and its message is refused rather than half-understood.
+    if list(obj) != list(TOP_LEVEL_KEYS):
+        raise ProtocolError("message", f"expected a map of exactly {list(TOP_LEVEL_KEYS)} in that order, "
+                                       f"got keys {list(obj)[:8]!r}")
+    topic = obj["topic"]
+    if not isinstance(topic, str):
+        raise ProtocolError("topic", f"expected a string, got {type(topic).__name__}")
+    header = _header_from_wire(obj["hdr"])
+    body = obj["body"]
     if not isinstance(body, dict):
         raise ProtocolError("body", f"expected a map, got {type(body).__name__}")
     return _decode_body(topic, header, body)

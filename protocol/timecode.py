@@ -95,6 +95,11 @@ class Timecode:
             return cls(obj["h"], obj["m"], obj["s"], obj["f"], rate[0], rate[1], obj["df"])
         except KeyError as missing:
             raise ProtocolError(f"{field}.{missing.args[0]}", "missing") from None
+        except ProtocolError as error:
+            # The constructor names fields "tc.*"; on the wire the reader must see the full path.
+            if field != "tc" and error.field.startswith("tc"):
+                raise ProtocolError(field + error.field[2:], error.problem) from None
+            raise
 
 
 def _dropped_per_minute(fps: int) -> int:
