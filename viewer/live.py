@@ -1,0 +1,176 @@
+"""The live view: one `tick` polls the stream client, renders the newest mesh and paints HUD and preview,
+returning the whole picture. The window and the headless screenshot run exactly this code.
+
+It must never own a window or an event loop, and never block longer than the tick's timeout.
+"""
+
+import collections
+import time
+from dataclasses import dataclass
+
+import moderngl
+import numpy as np
+
+from viewer.client import SolvedFrame, StreamClient
+from viewer.hud import (
+    HudInfo,
+    draw_color_scale,
+    draw_hud,
+    heat_colors,
+    preview_panel,
+    side_by_side,
+    vertex_error_mm,
+)
+from viewer.render import MeshRenderer, OrbitView
+
+FPS_WINDOW_S = 1.0
+
+
+@dataclass
+class Reference:
+    """A tracked point cache to compare the stream against: frame = stream's source_seq + offset."""
+
+    vertices: np.ndarray  # (T, V, 3) cm, may be a memmap
+    offset: int = 0
+
+    def frame_for(self, source_seq: int) -> np.ndarray | None:
+        index = source_seq + self.offset
+        if 0 <= index < len(self.vertices):
+            return np.asarray(self.vertices[index], dtype=np.float32)
+        return None
+
+
+@dataclass
+class ViewToggles:
+    wireframe: bool = False
+    overlay: bool = True  # ground truth drawn translucent (needs a reference)
+    heat: bool = True  # error heat map (needs a reference)
+
+
+class LiveView:
+    """Glue between StreamClient, MeshRenderer and the HUD for one picture size."""
+
+    def __init__(self, client: StreamClient, width: int = 640, height: int = 480, *,
+                 ctx: moderngl.Context | None = None, reference: Reference | None = None,
+                 heat_max_mm: float = 3.0, confidence_warn: float = 1.0, show_preview: bool | None = None):
+        self.client, self.width, self.height = client, width, height
+        self.ctx = ctx if ctx is not None else moderngl.create_standalone_context(backend="egl")
+        self._owns_ctx = ctx is None
+        self.reference, self.heat_max_mm, self.confidence_warn = reference, heat_max_mm, confidence_warn
+        self.show_preview = client.preview_endpoint is not None if show_preview is None else show_preview
+        self.toggles = ViewToggles()
+        self.view: OrbitView | None = None
+        self.renderer: MeshRenderer | None = None
+        self._generation = 0
+        self.last_frame: SolvedFrame | None = None
+        self._shown_ns = collections.deque()
+        self.frames_shown = 0
+        self.last_picture: np.ndarray | None = None
+
+    # --- camera controls (the window maps mouse and keys onto these) ---------------------------------
+
+    def orbit(self, d_yaw_deg: float, d_pitch_deg: float) -> None:
+        if self.view is not None:
+            self.view = self.view.orbited(d_yaw_deg, d_pitch_deg)
+
+    def zoom(self, factor: float) -> None:
+        if self.view is not None:
+            self.view = self.view.zoomed(factor)
+
+    def reset_view(self) -> None:
+        if self.renderer is not None:
+            self.view = self.renderer.default_view
+
+    # --- one frame -----------------------------------------------------------------------------------
+
+    def _sync_renderer(self) -> None:
+        describe = self.client.describe
+        if describe is None or self._generation == self.client.describe_generation:
+            return
+        same_mesh = (self.renderer is not None and self.renderer.vertex_count == describe.rest.shape[0]
+                     and np.array_equal(self.renderer.triangles, describe.triangles))
+        if not same_mesh:
+            if self.renderer is not None:
+                self.renderer.release()
+            self.renderer = MeshRenderer(describe.triangles, self.width, self.height, ctx=self.ctx)
+            self.view = self.renderer.fit(describe.rest)
+            self.last_frame = None  # its vertex count belongs to the old topology
+        self._generation = self.client.describe_generation
+
+    def tick(self, timeout_ms: int = 10) -> np.ndarray:
+        """Poll, render, paint; returns the composite (H, W', 3) uint8 RGB picture."""
+        frame = self.client.poll(timeout_ms)
+        self._sync_renderer()
+        now = time.monotonic_ns()
+        if frame is not None and self.renderer is not None and frame.vertices.shape[0] == self.renderer.vertex_count:
+            self.last_frame = frame
+            self.frames_shown += 1
+            self._shown_ns.append(now)
+        while self._shown_ns and now - self._shown_ns[0] > FPS_WINDOW_S * 1e9:
+            self._shown_ns.popleft()
+
+        info = self._hud_info(now)
+        if self.renderer is None or self.last_frame is None:
+            mesh_rgb = preview_panel(None, self.height, self.width,
+                                     note=self._waiting_note())
+        else:
+            mesh_rgb = self._render_mesh(self.last_frame, info)
+        draw_hud(mesh_rgb, info)
+        picture = mesh_rgb
+        if self.show_preview:
+            note = "" if self.client.latest_preview is not None else f"no preview from {self.client.preview_endpoint}"
+            panel = preview_panel(self.client.latest_preview, self.height, None if note == "" else self.width * 3 // 4,
+                                  note=note)
+            picture = side_by_side(mesh_rgb, panel)
+        self.last_picture = picture
+        return picture
+
+    def _waiting_note(self) -> str:
+        if self.client.describe is None:
+            return f"waiting for the solver at {self.client.control_endpoint}"
+        return f"waiting for frames on {self.client.connect_endpoint}"
+
+    def _render_mesh(self, frame: SolvedFrame, info: HudInfo) -> np.ndarray:
+        truth = self.reference.frame_for(frame.message.source_seq) if self.reference is not None else None
+        if truth is not None and truth.shape != frame.vertices.shape:
+            info.extra.append(f"reference has {truth.shape[0]} vertices, stream {frame.vertices.shape[0]}: ignored")
+            truth = None
+        colors = None
+        if truth is not None:
+            error_mm = vertex_error_mm(frame.vertices, truth)
+            mask = self.client.describe.mask.astype(bool) if self.client.describe is not None else None
+            animated = error_mm[mask] if mask is not None and mask.any() else error_mm
+            info.extra.append(f"rmse vs reference {np.sqrt(np.mean(animated ** 2)):.2f} mm "
+                              f"(frame {frame.message.source_seq + self.reference.offset})")
+            if self.toggles.heat:
+                colors = heat_colors(error_mm, self.heat_max_mm)
+        elif self.reference is not None:
+            info.extra.append("reference: no frame for this source seq")
+        picture = self.renderer.render(frame.vertices, colors=colors, wireframe=self.toggles.wireframe,
+                                       view=self.view, overlay=truth if self.toggles.overlay else None)
+        if colors is not None:
+            draw_color_scale(picture, self.heat_max_mm)
+        return picture
+
+    def _hud_info(self, now_ns: int) -> HudInfo:
+        counts = self.client.counts
+        info = HudInfo(status=self.client.status(now_ns), model_id=self.client.model_id, dropped=counts.dropped,
+                       skipped=counts.skipped, bad_messages=counts.bad_messages, restarts=counts.restarts,
+                       confidence_warn=self.confidence_warn)
+        if len(self._shown_ns) >= 2:
+            span_s = (self._shown_ns[-1] - self._shown_ns[0]) / 1e9
+            info.fps = (len(self._shown_ns) - 1) / span_s if span_s > 0 else None
+        if self.last_frame is not None:
+            info.latency_ms = self.last_frame.latency_ms
+            info.solve_ms = self.last_frame.message.solve_ns / 1e6
+            info.confidence = self.last_frame.message.confidence
+        if self.client.last_error and info.status != "connected":
+            info.extra.append(self.client.last_error[:90])
+        return info
+
+    def release(self) -> None:
+        if self.renderer is not None:
+            self.renderer.release()
+            self.renderer = None
+        if self._owns_ctx:
+            self.ctx.release()
