@@ -1,0 +1,165 @@
+"""`solver-node online | batch`: the solver's command line (click), with a TOML config whose values flags override.
+
+Config file: top-level keys apply to both commands, a [online] or [batch] table to that command only;
+keys are the long option names (`max-batch` or `max_batch`). This module only parses options and wires
+the parts together; it must never hold solving logic of its own.
+"""
+
+import logging
+import signal
+import sys
+import threading
+import tomllib
+from pathlib import Path
+
+import click
+
+from solver_node.model import PROVIDER_ORDER, ModelError, SessionTuning, SolverModel
+
+log = logging.getLogger("solver_node")
+CONTEXT = {"show_default": True, "help_option_names": ["-h", "--help"], "max_content_width": 110}
+
+
+def _load_config(ctx: click.Context, _param, value):
+    """Eager --config callback: the file's values become the command's defaults, so flags still win."""
+    if value is None:
+        return None
+    path = Path(value)
+    try:
+        data = tomllib.loads(path.read_text())
+    except (OSError, tomllib.TOMLDecodeError) as error:
+        raise click.BadParameter(f"{path}: {error}") from None
+    command = ctx.command.name
+    flat = {k: v for k, v in data.items() if not isinstance(v, dict)}
+    flat.update(data.get(command, {}) if isinstance(data.get(command), dict) else {})
+    known = {p.name for p in ctx.command.params}
+    defaults = {}
+    for key, val in flat.items():
+        name = key.replace("-", "_")
+        if name not in known:
+            raise click.BadParameter(f"{path}: unknown key {key!r} for `solver-node {command}`; "
+                                     f"known: {sorted(k.replace('_', '-') for k in known if k != 'config')}")
+        defaults[name] = val
+    ctx.default_map = {**(ctx.default_map or {}), **defaults}
+    return path
+
+
+def _common(function):
+    """Options shared by online and batch: the model, where it runs and how the session is tuned."""
+    options = [
+        click.option("--config", type=click.Path(exists=True, dir_okay=False), callback=_load_config,
+                     is_eager=True, expose_value=False, help="TOML file of option values (flags override)."),
+        click.option("--model", "model_path", required=True, type=click.Path(dir_okay=False),
+                     help="model.onnx written by `trainer export`."),
+        click.option("--int8", "int8_path", type=click.Path(dir_okay=False), default=None,
+                     help="int8 model from `trainer calibrate` to run instead (checked against --model)."),
+        click.option("--provider", type=click.Choice(("auto",) + PROVIDER_ORDER), default="auto",
+                     help="Execution provider; auto = TensorRT, then CUDA, then CPU."),
+        click.option("--threads", type=click.IntRange(0, 256), default=0,
+                     help="Intra-op threads; 0 = physical cores."),
+        click.option("--spin/--no-spin", default=True,
+                     help="Let onnxruntime workers spin between runs (lower latency, burns idle CPU)."),
+        click.option("--expect-topology", default=None, metavar="HASH",
+                     help="Refuse a model whose topology hash differs (16 hex digits)."),
+        click.option("--log-level", type=click.Choice(["debug", "info", "warning", "error"]), default="info"),
+    ]
+    for option in reversed(options):
+        function = option(function)
+    return function
+
+
+def _open_model(model_path, int8_path, provider, threads, spin, expect_topology) -> SolverModel:
+    try:
+        return SolverModel(model_path, provider=provider, expected_topology=expect_topology, int8_path=int8_path,
+                           tuning=SessionTuning(intra_op_threads=threads, spin=spin))
+    except ModelError as error:
+        raise click.ClickException(str(error)) from None
+
+
+def _setup_logging(level: str):
+    logging.basicConfig(level=level.upper(), stream=sys.stderr,
+                        format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+
+
+@click.group(context_settings=CONTEXT)
+def main():
+    """Solve face vertices from head-cam frames with an actor's model.onnx (onnxruntime)."""
+
+
+@main.command(context_settings=CONTEXT)
+@_common
+@click.option("--frames", default="tcp://127.0.0.1:5550", help="Frame endpoint (capture node's PUB or PUSH).")
+@click.option("--publish", default="tcp://127.0.0.1:5560", help="Vertex stream endpoint to bind (PUB).")
+@click.option("--control", default="tcp://127.0.0.1:5561", help="Control endpoint to bind (REP).")
+@click.option("--encodings", default="f32", help="Comma-separated vertex encodings, each on its own topic: "
+                                                 "f32, f16, pca (coefficients; decode with describe's basis).")
+@click.option("--lossless", is_flag=True, help="Solve every frame in order (offline replays) instead of "
+                                               "only the newest.")
+@click.option("--frames-pattern", type=click.Choice(["sub", "pull"]), default="sub",
+              help="sub for a capture PUB stream, pull for a PUSH (lossless) stream.")
+@click.option("--frames-bind", is_flag=True, help="Bind the frame socket (when the sender connects).")
+@click.option("--max-batch", type=click.IntRange(1, 1024), default=1,
+              help="Lossless mode: solve up to this many queued frames per run.")
+@click.option("--heartbeat-s", type=click.FloatRange(0.05, 60), default=1.0,
+              help="Heartbeat interval while no frames arrive, seconds.")
+def online(model_path, int8_path, provider, threads, spin, expect_topology, log_level, frames, publish, control,
+           encodings, lossless, frames_pattern, frames_bind, max_batch, heartbeat_s):
+    """Solve the newest frame as it arrives and publish vertex frames; answer describe/stats/ping."""
+    from solver_node.frames import parse_encodings
+    from solver_node.online import OnlineConfig, OnlineSolver
+
+    _setup_logging(log_level)
+    try:
+        encoding_list = parse_encodings(encodings)
+    except ValueError as error:
+        raise click.BadParameter(str(error), param_hint="--encodings") from None
+    model = _open_model(model_path, int8_path, provider, threads, spin, expect_topology)
+    config = OnlineConfig(frames=frames, publish=publish, control=control, encodings=encoding_list,
+                          lossless=lossless, frames_pattern=frames_pattern, frames_bind=frames_bind,
+                          heartbeat_s=heartbeat_s, max_batch=max_batch)
+    node = OnlineSolver(model, config)
+    stop = threading.Event()
+    for signum in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(signum, lambda *_: stop.set())
+    try:
+        node.start()
+    except OSError as error:
+        raise click.ClickException(str(error)) from None
+    click.echo(f"solver-node online: publishing {node.endpoints['publish']}, control {node.endpoints['control']}",
+               err=True)
+    node.wait(stop)
+    snapshot = node.stats_dict()
+    click.echo(f"solver-node online: stopped after {snapshot['frames_solved']} frames solved, "
+               f"{snapshot['frames_skipped']} skipped, {snapshot['drops_bad_message']} bad messages", err=True)
+
+
+@main.command(context_settings=CONTEXT)
+@_common
+@click.argument("inputs", nargs=-1, required=True, type=click.Path(exists=True))
+@click.option("--out", "out_dir", required=True, type=click.Path(file_okay=False), help="Output folder.")
+@click.option("--batch", "batch_size", type=click.IntRange(0, 4096), default=0,
+              help="Frames per inference run; 0 = measure a few sizes and take the fastest.")
+@click.option("--formats", default="pc2,npy", help="Comma-separated outputs: pc2, npy, obj (OBJ sequence).")
+@click.option("--restart", is_flag=True, help="Ignore partial results of an interrupted run and start over.")
+def batch(model_path, int8_path, provider, threads, spin, expect_topology, log_level, inputs, out_dir, batch_size,
+          formats, restart):
+    """Solve every frame of videos, image sequences or recorded takes, in order, into point caches."""
+    from solver_node.batch import BatchError, parse_formats, solve_inputs
+
+    _setup_logging(log_level)
+    try:
+        format_list = parse_formats(formats)
+    except ValueError as error:
+        raise click.BadParameter(str(error), param_hint="--formats") from None
+    model = _open_model(model_path, int8_path, provider, threads, spin, expect_topology)
+    try:
+        results = solve_inputs(model, [Path(p) for p in inputs], Path(out_dir), batch_size=batch_size,
+                               formats=format_list, restart=restart)
+    except BatchError as error:
+        raise click.ClickException(str(error)) from None
+    for result in results:
+        click.echo(f"{result.source}: {result.frames} frames -> {', '.join(str(p) for p in result.outputs)}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,258 @@
+"""Load and check a model.onnx, pick an execution provider, tune the session, and solve images.
+
+The one place the solver touches onnxruntime: online and batch mode both solve through `SolverModel`.
+It must never import torch (the node runs on machines without it) and never alter the model file.
+"""
+
+import logging
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import onnxruntime as ort
+
+from protocol import topology_hash
+from protocol.model_card import FORMAT_VERSION, PREFIX, ModelCard, ModelCardError
+
+log = logging.getLogger("solver_node.model")
+
+INPUT_NAME = "image"
+OUTPUT_VERTICES = "vertices"
+OUTPUT_COEFFS = "coeffs"
+# Preference order for provider="auto": fastest available first.
+PROVIDER_ORDER = ("tensorrt", "cuda", "cpu")
+PROVIDER_NAMES = {"tensorrt": "TensorrtExecutionProvider", "cuda": "CUDAExecutionProvider",
+                  "cpu": "CPUExecutionProvider"}
+
+
+class ModelError(ValueError):
+    """The model file cannot be used; the message names the file, the key or tensor, and what was expected."""
+
+
+def physical_core_count() -> int:
+    """Cores (not hyper-threads) this process may run on: intra-op threads beyond this only contend."""
+    allowed = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else set(range(os.cpu_count() or 1))
+    cores = set()
+    for cpu in allowed:
+        base = Path(f"/sys/devices/system/cpu/cpu{cpu}/topology")
+        try:
+            cores.add((base.joinpath("physical_package_id").read_text().strip(),
+                       base.joinpath("core_id").read_text().strip()))
+        except OSError:
+            cores.add(("?", str(cpu)))
+    return max(1, len(cores))
+
+
+def resolve_providers(provider: str) -> list[str]:
+    """onnxruntime provider names for "auto" | "tensorrt" | "cuda" | "cpu"; CPU is always the last fallback."""
+    available = ort.get_available_providers()
+    if provider == "auto":
+        chosen = [PROVIDER_NAMES[p] for p in PROVIDER_ORDER if PROVIDER_NAMES[p] in available]
+    elif provider in PROVIDER_NAMES:
+        if PROVIDER_NAMES[provider] not in available:
+            raise ModelError(f"execution provider {provider!r} ({PROVIDER_NAMES[provider]}) is not available in "
+                             f"this onnxruntime build; available: {available}")
+        chosen = [PROVIDER_NAMES[provider]]
+    else:
+        raise ModelError(f"unknown execution provider {provider!r}; choose auto, {', '.join(PROVIDER_ORDER)}")
+    if PROVIDER_NAMES["cpu"] not in chosen:
+        chosen.append(PROVIDER_NAMES["cpu"])
+    return chosen
+
+
+@dataclass
+class SessionTuning:
+    """CPU session settings. Defaults are what measured fastest on the project's machines."""
+
+    intra_op_threads: int = 0  # 0 = physical core count
+    spin: bool = True  # spinning workers cut per-run wake-up latency; turn off on a shared machine
+    arena: bool = True
+    optimization: str = "all"  # "all" | "extended" | "basic" | "none"
+
+    def session_options(self) -> ort.SessionOptions:
+        levels = {"all": ort.GraphOptimizationLevel.ORT_ENABLE_ALL,
+                  "extended": ort.GraphOptimizationLevel.ORT_ENABLE_EXTENDED,
+                  "basic": ort.GraphOptimizationLevel.ORT_ENABLE_BASIC,
+                  "none": ort.GraphOptimizationLevel.ORT_DISABLE_ALL}
+        if self.optimization not in levels:
+            raise ModelError(f"unknown graph optimisation level {self.optimization!r}; choose {sorted(levels)}")
+        options = ort.SessionOptions()
+        options.intra_op_num_threads = self.intra_op_threads or physical_core_count()
+        # One network per run and no parallel branches: a second inter-op pool would only steal cores.
+        options.inter_op_num_threads = 1
+        options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
+        options.graph_optimization_level = levels[self.optimization]
+        options.enable_cpu_mem_arena = self.arena
+        options.enable_mem_pattern = True
+        options.add_session_config_entry("session.intra_op.allow_spinning", "1" if self.spin else "0")
+        options.log_severity_level = 3
+        return options
+
+
+class SolverModel:
+    """A checked model.onnx and its onnxruntime session.
+
+    `solve(images)` takes (N, H, W) or (N, 1, H, W) uint8 images already preprocessed to card.input_hw and
+    returns (vertices (N, V, 3) f32 cm, coeffs (N, K) f32).
+    """
+
+    def __init__(self, path, *, provider: str = "auto", expected_topology: str | None = None,
+                 expected_vertex_count: int | None = None, tuning: SessionTuning | None = None,
+                 int8_path=None):
+        self.path = Path(path)
+        run_path = self.path if int8_path is None else Path(int8_path)
+        self.tuning = tuning or SessionTuning()
+        self.providers = resolve_providers(provider)
+        if not run_path.is_file():
+            raise ModelError(f"{run_path}: no such model file")
+        try:
+            self.session = ort.InferenceSession(str(run_path), sess_options=self.tuning.session_options(),
+                                                providers=self.providers)
+        except Exception as error:  # onnxruntime raises its own exception types for bad files
+            raise ModelError(f"{run_path}: onnxruntime cannot load the model ({type(error).__name__}: {error})") \
+                from None
+        run_card = card_from_metadata(self.session.get_modelmeta().custom_metadata_map, run_path)
+        self.card = run_card if int8_path is None else read_card(self.path)
+        check_card(self.card, self.path, expected_topology, expected_vertex_count)
+        if int8_path is not None:
+            int8_card = run_card
+            if (int8_card.topology_hash, int8_card.vertex_count, int8_card.input_hw) != \
+                    (self.card.topology_hash, self.card.vertex_count, self.card.input_hw):
+                raise ModelError(f"{run_path}: int8 model does not match {self.path} (topology "
+                                 f"{int8_card.topology_hash} vs {self.card.topology_hash}, vertices "
+                                 f"{int8_card.vertex_count} vs {self.card.vertex_count}, input "
+                                 f"{int8_card.input_hw} vs {self.card.input_hw}); calibrate it from the same run")
+        self.run_path = run_path
+        self.quantization = run_card.quantization
+        self.provider = self.session.get_providers()[0]
+        check_graph(self.session, self.card, run_path)
+        self.input_hw = tuple(self.card.input_hw)
+        self.coeff_count = int(self.card.basis.shape[0])
+        self.warmed_batches: set[int] = set()
+
+    def solve(self, images: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        batch = self._as_input(images)
+        vertices, coeffs = self.session.run([OUTPUT_VERTICES, OUTPUT_COEFFS], {INPUT_NAME: batch})
+        return vertices, coeffs
+
+    def _as_input(self, images: np.ndarray) -> np.ndarray:
+        images = np.asarray(images)
+        if images.dtype != np.uint8:
+            raise ModelError(f"{self.path}: input images must be uint8, got {images.dtype}")
+        if images.ndim == 3:
+            images = images[:, None]
+        h, w = self.input_hw
+        if images.ndim != 4 or images.shape[1:] != (1, h, w):
+            raise ModelError(f"{self.path}: input images must be (N, {h}, {w}) or (N, 1, {h}, {w}) "
+                             f"(facecap.input_hw), got {images.shape}")
+        return np.ascontiguousarray(images)
+
+    def warm_up(self, batch_sizes=(1,), repeats: int = 2) -> None:
+        """Run each batch size before timing or serving: the first run at a size pays for memory-arena growth
+        and page faults (measured: half the throughput at large batches), which must not hit a live frame."""
+        h, w = self.input_hw
+        for n in sorted(set(int(b) for b in batch_sizes)):
+            images = np.full((n, 1, h, w), 128, np.uint8)
+            for _ in range(repeats):
+                self.solve(images)
+            self.warmed_batches.add(n)
+
+    def frames_per_second(self, batch: int, seconds: float = 0.5, min_runs: int = 2) -> float:
+        """Throughput of the bare session at one batch size (warms that size up first)."""
+        if batch not in self.warmed_batches:
+            self.warm_up([batch])
+        h, w = self.input_hw
+        images = np.random.default_rng(0).integers(0, 256, (batch, 1, h, w), dtype=np.uint8)
+        runs, start = 0, time.perf_counter()
+        while runs < min_runs or time.perf_counter() - start < seconds:
+            self.solve(images)
+            runs += 1
+        return runs * batch / (time.perf_counter() - start)
+
+    def choose_batch_size(self, candidates=(1, 4, 8, 16, 32), seconds: float = 0.3) -> int:
+        """The candidate with the best measured frames/s; a smaller one wins unless a larger is 3% faster."""
+        best, best_fps = None, 0.0
+        for n in sorted(candidates):
+            fps = self.frames_per_second(n, seconds)
+            log.info("batch %d: %.1f frames/s", n, fps)
+            if best is None or fps > best_fps * 1.03:
+                best, best_fps = n, fps
+        return best
+
+    def describe(self) -> str:
+        return (f"{self.run_path.name} ({self.quantization}) on {self.provider}, input {self.input_hw[0]}x"
+                f"{self.input_hw[1]}, {self.card.vertex_count} vertices, topology {self.card.topology_hash}")
+
+
+def read_card(path: Path) -> ModelCard:
+    """The ModelCard from a model file's metadata, read through onnxruntime (no onnx package needed)."""
+    path = Path(path)
+    if not path.is_file():
+        raise ModelError(f"{path}: no such model file")
+    try:
+        options = ort.SessionOptions()
+        options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_DISABLE_ALL
+        options.log_severity_level = 3
+        meta = ort.InferenceSession(str(path), sess_options=options,
+                                    providers=["CPUExecutionProvider"]).get_modelmeta().custom_metadata_map
+    except Exception as error:
+        raise ModelError(f"{path}: not a loadable ONNX model ({type(error).__name__}: {error})") from None
+    return card_from_metadata(meta, path)
+
+
+def card_from_metadata(meta: dict[str, str], path: Path) -> ModelCard:
+    if PREFIX + "format_version" not in meta:
+        raise ModelError(f"{path}: metadata key {PREFIX}format_version missing; this is not a facecap model "
+                         f"(export it with `trainer export`, which writes format version {FORMAT_VERSION})")
+    try:
+        return ModelCard.from_metadata(meta, str(path))
+    except ModelCardError as error:
+        raise ModelError(str(error)) from None
+
+
+def check_card(card: ModelCard, path: Path, expected_topology: str | None, expected_vertex_count: int | None):
+    computed = topology_hash(card.vertex_count, card.triangles)
+    if computed != card.topology_hash:
+        raise ModelError(f"{path}: metadata {PREFIX}topology_hash is {card.topology_hash} but the triangles in "
+                         f"{PREFIX}triangles hash to {computed}; the model file is inconsistent, re-export it")
+    if expected_topology is not None and expected_topology != card.topology_hash:
+        raise ModelError(f"{path}: topology hash {card.topology_hash} ({PREFIX}topology_hash) does not match the "
+                         f"expected {expected_topology}; this model is for a different mesh")
+    if expected_vertex_count is not None and expected_vertex_count != card.vertex_count:
+        raise ModelError(f"{path}: {card.vertex_count} vertices ({PREFIX}vertex_count), expected "
+                         f"{expected_vertex_count}")
+    if len(card.input_hw) != 2 or min(card.input_hw) < 8:
+        raise ModelError(f"{path}: metadata {PREFIX}input_hw {card.input_hw} is not a usable rows,columns size")
+
+
+def check_graph(session: ort.InferenceSession, card: ModelCard, path: Path) -> None:
+    """The graph's tensors must agree with the card: input image (N,1,H,W) uint8, vertices (N,V,3), coeffs (N,K)."""
+    inputs = {i.name: i for i in session.get_inputs()}
+    outputs = {o.name: o for o in session.get_outputs()}
+    if INPUT_NAME not in inputs or len(inputs) != 1:
+        raise ModelError(f"{path}: expected exactly one input named {INPUT_NAME!r}, found {sorted(inputs)}")
+    image = inputs[INPUT_NAME]
+    if image.type != "tensor(uint8)":
+        raise ModelError(f"{path}: input {INPUT_NAME!r} has type {image.type}, expected tensor(uint8)")
+    h, w = card.input_hw
+    _check_dims(path, f"input {INPUT_NAME!r}", image.shape, [None, 1, h, w],
+                f"(N, 1, {h}, {w}) from {PREFIX}input_hw")
+    for name in (OUTPUT_VERTICES, OUTPUT_COEFFS):
+        if name not in outputs:
+            raise ModelError(f"{path}: output {name!r} missing; outputs are {sorted(outputs)}")
+    _check_dims(path, f"output {OUTPUT_VERTICES!r}", outputs[OUTPUT_VERTICES].shape, [None, card.vertex_count, 3],
+                f"(N, {card.vertex_count}, 3) from {PREFIX}vertex_count")
+    k = card.basis.shape[0]
+    _check_dims(path, f"output {OUTPUT_COEFFS!r}", outputs[OUTPUT_COEFFS].shape, [None, k],
+                f"(N, {k}) from the rows of {PREFIX}basis")
+
+
+def _check_dims(path, what, actual, expected, explain):
+    if len(actual) != len(expected):
+        raise ModelError(f"{path}: {what} has shape {actual}, expected {explain}")
+    for got, want in zip(actual, expected, strict=True):
+        # Symbolic (str) or unknown (None) dims are checked at run time instead.
+        if want is not None and isinstance(got, int) and got != want:
+            raise ModelError(f"{path}: {what} has shape {actual}, expected {explain}")

@@ -1,0 +1,380 @@
+"""Online mode: receive frames, solve the newest one, publish vertex frames, answer the control socket.
+
+Three threads, each owning its ZeroMQ socket (sockets are not thread-safe):
+- receive: drains the frame socket, decodes and checks each message, and drops it into a one-slot
+  "latest" holder (a newer frame replaces an unsolved one, which is counted as skipped), or, in
+  lossless mode, into a bounded FIFO that is solved completely and in order;
+- solve: takes from the holder, runs the model, publishes every requested encoding, sends heartbeats
+  when idle;
+- control: REP socket answering describe / stats / ping without ever waiting on the solve loop.
+This module must never queue stale work in latest mode, and never let one bad message stop the node.
+"""
+
+import logging
+import queue
+import secrets
+import threading
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import zmq
+
+from protocol import (
+    DescribeReply,
+    ErrorReply,
+    Frame,
+    Header,
+    Heartbeat,
+    Pong,
+    ProtocolError,
+    Request,
+    StatsReply,
+    decode,
+    encode,
+)
+from protocol.messages import topic_prefix
+from solver_node.confidence import ConfidenceScorer
+from solver_node.frames import vertex_frames
+from solver_node.model import SolverModel
+from solver_node.stats import NodeStats
+
+log = logging.getLogger("solver_node.online")
+
+POLL_MS = 100  # how often idle threads look at the stop flag
+SAME_HOST_LATENCY_LIMIT_NS = 3600 * 10**9  # a larger capture-to-publish gap means clocks of different hosts
+
+
+@dataclass
+class OnlineConfig:
+    frames: str = "tcp://127.0.0.1:5550"
+    publish: str = "tcp://127.0.0.1:5560"
+    control: str = "tcp://127.0.0.1:5561"
+    encodings: list[str] = field(default_factory=lambda: ["f32"])
+    lossless: bool = False  # solve every frame in order instead of only the newest
+    frames_pattern: str = "sub"  # "sub" (capture PUB) or "pull" (capture PUSH, lossless offline)
+    frames_bind: bool = False  # capture normally binds; bind here when the sender connects
+    heartbeat_s: float = 1.0
+    max_batch: int = 1  # lossless mode: solve up to this many queued frames in one run
+    lossless_queue: int = 64  # frames held before the receiver pushes back on the socket
+
+
+class LatestSlot:
+    """Holds at most one item; put() returns the item it displaced (a frame that will now never be solved)."""
+
+    def __init__(self):
+        self._item = None
+        self._cond = threading.Condition()
+
+    def put(self, item):
+        with self._cond:
+            displaced, self._item = self._item, item
+            self._cond.notify()
+        return displaced
+
+    def take(self, timeout_s: float):
+        with self._cond:
+            if self._item is None:
+                self._cond.wait(timeout_s)
+            item, self._item = self._item, None
+        return item
+
+
+class OnlineSolver:
+    """Start with start(); actual endpoints (after binding "tcp://127.0.0.1:*") are in .endpoints."""
+
+    node_name = "solver"
+
+    def __init__(self, model: SolverModel, config: OnlineConfig, context: zmq.Context | None = None):
+        if config.frames_pattern not in ("sub", "pull"):
+            raise ValueError(f"frames_pattern {config.frames_pattern!r}: expected 'sub' or 'pull'")
+        self.model = model
+        self.card = model.card
+        self.config = config
+        self.scorer = ConfidenceScorer.from_card(self.card)
+        self.stats = NodeStats()
+        self.stream_id = secrets.randbits(64)
+        self.seq = 0
+        self.endpoints: dict[str, str] = {}
+        self._context = context or zmq.Context.instance()
+        self._stop = threading.Event()
+        self._threads: list[threading.Thread] = []
+        self._slot = LatestSlot()
+        self._fifo: queue.Queue = queue.Queue(maxsize=max(1, config.lossless_queue))
+        self._last_source: dict[str, int] = {}
+        self._expected_hw = tuple(self.card.input_hw)
+        self._describe_body = None
+        self._errors_logged: dict[str, int] = {}
+
+    # --- lifecycle ---------------------------------------------------------------------------------
+
+    def start(self) -> "OnlineSolver":
+        cfg = self.config
+        batches = {1} | ({cfg.max_batch} if cfg.lossless else set())
+        self.model.warm_up(sorted(batches))
+        self._frames_sock = self._context.socket(zmq.SUB if cfg.frames_pattern == "sub" else zmq.PULL)
+        if cfg.frames_pattern == "sub":
+            self._frames_sock.setsockopt(zmq.SUBSCRIBE, topic_prefix(Frame.TOPIC))
+            # Latest mode: a short kernel-side queue, so a starved receiver loses old frames (counted as
+            # sequence gaps) instead of handing the solver stale ones. Lossless: never drop.
+            self._frames_sock.setsockopt(zmq.RCVHWM, 0 if cfg.lossless else 4)
+        self._frames_sock.setsockopt(zmq.LINGER, 0)
+        self._pub_sock = self._context.socket(zmq.PUB)
+        self._pub_sock.setsockopt(zmq.LINGER, 1000)
+        self._pub_sock.setsockopt(zmq.SNDHWM, 0 if cfg.lossless else 1000)
+        self._ctl_sock = self._context.socket(zmq.REP)
+        self._ctl_sock.setsockopt(zmq.LINGER, 0)
+        try:
+            if cfg.frames_bind:
+                self._frames_sock.bind(cfg.frames)
+            else:
+                self._frames_sock.connect(cfg.frames)
+            self._pub_sock.bind(cfg.publish)
+            self._ctl_sock.bind(cfg.control)
+        except zmq.ZMQError as error:
+            self._close_sockets()
+            raise OSError(f"cannot open solver sockets (frames {cfg.frames}, publish {cfg.publish}, "
+                          f"control {cfg.control}): {error}") from None
+        self.endpoints = {"frames": self._frames_sock.getsockopt_string(zmq.LAST_ENDPOINT) or cfg.frames,
+                          "publish": self._pub_sock.getsockopt_string(zmq.LAST_ENDPOINT),
+                          "control": self._ctl_sock.getsockopt_string(zmq.LAST_ENDPOINT)}
+        for target, name in ((self._receive_loop, "receive"), (self._solve_loop, "solve"),
+                             (self._control_loop, "control")):
+            thread = threading.Thread(target=self._guard, args=(target,), name=f"solver-{name}", daemon=True)
+            thread.start()
+            self._threads.append(thread)
+        log.info("solver online: %s; frames %s (%s%s), vertices %s %s, control %s", self.model.describe(),
+                 self.endpoints["frames"], cfg.frames_pattern, ", lossless" if cfg.lossless else ", latest-only",
+                 self.endpoints["publish"], cfg.encodings, self.endpoints["control"])
+        return self
+
+    def stop(self, timeout_s: float = 5.0) -> None:
+        self._stop.set()
+        for thread in self._threads:
+            thread.join(timeout_s)
+        self._close_sockets()
+
+    def wait(self, stop: threading.Event) -> None:
+        """Block until `stop` is set (the CLI's signal handler sets it) or a thread died."""
+        while not stop.wait(0.2):
+            if not all(t.is_alive() for t in self._threads):
+                break
+        self.stop()
+
+    def __enter__(self):
+        return self.start()
+
+    def __exit__(self, *exc):
+        self.stop()
+
+    def _close_sockets(self):
+        for name in ("_frames_sock", "_pub_sock", "_ctl_sock"):
+            sock = getattr(self, name, None)
+            if sock is not None and not sock.closed:
+                sock.close()
+
+    def _guard(self, target):
+        try:
+            target()
+        except Exception:
+            log.exception("solver thread %s failed; stopping the node", threading.current_thread().name)
+            self._stop.set()
+
+    def _warn(self, kind: str, message: str) -> None:
+        # First occurrence and then every hundredth: a flood of garbage must not flood the log too.
+        n = self._errors_logged.get(kind, 0)
+        self._errors_logged[kind] = n + 1
+        if n % 100 == 0:
+            log.warning("%s (%d so far)", message, n + 1)
+
+    # --- receive -----------------------------------------------------------------------------------
+
+    def _receive_loop(self):
+        sock, cfg = self._frames_sock, self.config
+        poller = zmq.Poller()
+        poller.register(sock, zmq.POLLIN)
+        while not self._stop.is_set():
+            if not poller.poll(POLL_MS):
+                continue
+            while not self._stop.is_set():
+                try:
+                    message = sock.recv(zmq.NOBLOCK, copy=False)
+                except zmq.Again:
+                    break
+                parts = 1
+                while sock.getsockopt(zmq.RCVMORE):
+                    sock.recv()
+                    parts += 1
+                if parts > 1:
+                    self.stats.count("drops_bad_message")
+                    self._warn("multipart", f"dropped a {parts}-part message on the frame socket; frames are "
+                                            f"single-part msgpack (PROTOCOL.md)")
+                    continue
+                frame = self._check_frame(message.buffer)
+                if frame is None:
+                    continue
+                self.stats.received()
+                if cfg.lossless:
+                    while not self._stop.is_set():
+                        try:
+                            self._fifo.put(frame, timeout=POLL_MS / 1000)
+                            break
+                        except queue.Full:
+                            continue
+                elif self._slot.put(frame) is not None:
+                    self.stats.count("frames_skipped")
+
+    def _check_frame(self, buffer) -> Frame | None:
+        try:
+            message = decode(buffer)
+        except ProtocolError as error:
+            self.stats.count("drops_bad_message")
+            self._warn("bad", f"dropped a bad message on the frame socket: {error}")
+            return None
+        if not isinstance(message, Frame) or type(message) is not Frame:
+            self.stats.count("drops_wrong_topic")
+            self._warn("topic", f"dropped a {type(message).__name__} on the frame socket; expected frame")
+            return None
+        image = message.image
+        if image.ndim == 3 and image.shape[2] == 1:
+            image = image[:, :, 0]
+        if image.shape != self._expected_hw:
+            self.stats.count("drops_wrong_size")
+            self._warn("size", f"dropped frame seq {message.header.seq}: image {list(message.image.shape)}, this "
+                               f"model takes {self._expected_hw[0]}x{self._expected_hw[1]} gray (card input_hw); "
+                               f"set the capture node's output size to match")
+            return None
+        message.image = image
+        self._track_sequence(message.header)
+        return message
+
+    def _track_sequence(self, header: Header):
+        last_stream, last_seq = self._last_source.get("stream"), self._last_source.get("seq")
+        if last_stream is not None and header.stream != last_stream:
+            self.stats.count("source_restarts")
+        elif last_seq is not None and header.seq > last_seq + 1:
+            self.stats.count("frames_lost", header.seq - last_seq - 1)
+        self._last_source = {"stream": header.stream, "seq": header.seq}
+
+    # --- solve and publish -------------------------------------------------------------------------
+
+    def _next_batch(self, timeout_s: float) -> list[Frame]:
+        if not self.config.lossless:
+            frame = self._slot.take(timeout_s)
+            return [] if frame is None else [frame]
+        try:
+            batch = [self._fifo.get(timeout=timeout_s)]
+        except queue.Empty:
+            return []
+        while len(batch) < self.config.max_batch:
+            try:
+                batch.append(self._fifo.get_nowait())
+            except queue.Empty:
+                break
+        return batch
+
+    def _solve_loop(self):
+        last_sent = time.monotonic()
+        heartbeat_s = self.config.heartbeat_s
+        while not self._stop.is_set():
+            wait_s = min(POLL_MS / 1000, max(0.0, heartbeat_s - (time.monotonic() - last_sent)))
+            batch = self._next_batch(wait_s)
+            if not batch:
+                if time.monotonic() - last_sent >= heartbeat_s:
+                    self._send_heartbeat("waiting-for-frames")
+                    last_sent = time.monotonic()
+                continue
+            self._solve_and_publish(batch)
+            last_sent = time.monotonic()
+        self._send_heartbeat("stopping")
+
+    def _solve_and_publish(self, batch: list[Frame]):
+        images = np.stack([f.image for f in batch])
+        t0 = time.monotonic_ns()
+        try:
+            vertices, coeffs = self.model.solve(images)
+        except Exception as error:  # a runtime failure on one frame must not end the session
+            self.stats.count("drops_bad_message", len(batch))
+            self._warn("solve", f"solve failed for {len(batch)} frame(s): {type(error).__name__}: {error}")
+            return
+        solve_ns = time.monotonic_ns() - t0
+        confidence = self.scorer.score(coeffs)
+        e2e_ms, published = [], 0
+        for i, frame in enumerate(batch):
+            src = frame.header
+            header = Header(self.stream_id, self.seq, src.t_capture_ns, src.t_wall_ns, src.timecode)
+            self.seq += 1
+            t_publish_ns = time.monotonic_ns()
+            for message in vertex_frames(self.config.encodings, header, vertices[i], coeffs[i],
+                                         solve_ns=solve_ns // len(batch), t_publish_ns=t_publish_ns,
+                                         model_id=self.card.model_id, topology=self.card.topology_hash,
+                                         source_stream=src.stream, source_seq=src.seq,
+                                         confidence=float(confidence[i])):
+                self._pub_sock.send(encode(message), copy=False)
+                published += 1
+            gap_ns = t_publish_ns - src.t_capture_ns
+            if 0 <= gap_ns < SAME_HOST_LATENCY_LIMIT_NS:
+                e2e_ms.append(gap_ns / 1e6)
+        self.stats.solved(len(batch), solve_ns / 1e6, e2e_ms, confidence.tolist(), published)
+
+    def _send_heartbeat(self, state: str):
+        header = Header(self.stream_id, max(self.seq - 1, 0), time.monotonic_ns(), time.time_ns())
+        self._pub_sock.send(encode(Heartbeat(header, self.node_name, state)))
+        self.stats.count("heartbeats_sent")
+
+    # --- control -----------------------------------------------------------------------------------
+
+    def _control_loop(self):
+        sock = self._ctl_sock
+        poller = zmq.Poller()
+        poller.register(sock, zmq.POLLIN)
+        while not self._stop.is_set():
+            if not poller.poll(POLL_MS):
+                continue
+            request = sock.recv()
+            while sock.getsockopt(zmq.RCVMORE):
+                sock.recv()
+            self.stats.count("control_requests")
+            sock.send(self.answer(request))
+
+    def answer(self, request_bytes: bytes) -> bytes:
+        """The encoded reply to one control request; never raises (a REP socket must always answer)."""
+        header = Header(self.stream_id, self.seq, time.monotonic_ns(), time.time_ns())
+        try:
+            request = decode(request_bytes)
+        except ProtocolError as error:
+            self.stats.count("control_errors")
+            code = "unsupported-version" if error.field == "hdr.ver" else "bad-request"
+            return encode(ErrorReply(header, code, f"undecodable request: {error}"))
+        if not isinstance(request, Request):
+            self.stats.count("control_errors")
+            return encode(ErrorReply(header, "unknown-request", f"expected a request (req.describe, req.stats, "
+                                                                f"req.ping), got {type(request).__name__}"))
+        try:
+            if request.kind == "ping":
+                return encode(Pong(header, self.node_name))
+            if request.kind == "stats":
+                return encode(StatsReply(header, self.stats_dict()))
+            return encode(self.describe_reply(header))
+        except Exception as error:
+            self.stats.count("control_errors")
+            log.exception("control request %s failed", request.kind)
+            return encode(ErrorReply(header, "internal", f"{type(error).__name__}: {error}"))
+
+    def stats_dict(self) -> dict:
+        out = self.stats.snapshot()
+        out.update({"node": self.node_name, "mode": "lossless" if self.config.lossless else "latest",
+                    "provider": self.model.provider, "model_id": self.card.model_id,
+                    "quantization": self.model.quantization, "encodings": ",".join(self.config.encodings),
+                    "last_seq": self.seq - 1})
+        return out
+
+    def describe_reply(self, header: Header) -> DescribeReply:
+        c = self.card
+        meta = {"actor": c.actor, "provider": self.model.provider, "quantization": self.model.quantization,
+                "train_rmse_mm": repr(c.train_rmse_mm), "val_rmse_mm": repr(c.val_rmse_mm),
+                "confidence_threshold": repr(c.confidence_threshold), "model_file": self.model.run_path.name,
+                "mode": "lossless" if self.config.lossless else "latest"}
+        return DescribeReply(header, c.model_id, c.topology_hash, c.units, c.triangles, c.rest, c.basis, c.mean,
+                             c.mask, tuple(c.crop), tuple(c.source_size), tuple(c.input_hw), dict(c.regions),
+                             [f"verts/{e}" for e in self.config.encodings], meta)
