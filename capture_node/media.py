@@ -1,0 +1,279 @@
+"""Streaming readers for recorded centre-camera footage: video files and image sequences.
+
+`open_frames(path)` returns a FrameSource yielding BGR uint8 frames in order, one at a time, so a
+shot of thousands of 1200x1600 frames never sits in memory. Video goes through OpenCV's FFmpeg
+backend, falling back to PyAV where OpenCV cannot open a file; image sequences (PNG, JPEG, 8/16-bit
+TIFF) through cv2.imread. Every error names the file and the frame. Must never crop, resize or
+convert to gray (that is `capture_node.preprocess`, the one shared function), and never import torch.
+"""
+
+from __future__ import annotations
+
+import glob
+import os
+import re
+from collections.abc import Iterator
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from capture_node.preprocess import to_uint8
+
+VIDEO_SUFFIXES = (".mp4", ".mkv", ".mov", ".avi", ".m4v", ".webm")
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".tif", ".tiff")
+DEFAULT_SEQUENCE_FPS = 30.0  # image files carry no rate; the paper's capture rate unless told otherwise
+BACKENDS = ("auto", "opencv", "pyav")
+
+
+class MediaError(RuntimeError):
+    """Footage that cannot be read; carries the file and (where known) the frame index."""
+
+    def __init__(self, path, problem: str, frame: int | None = None):
+        self.path = str(path)
+        self.frame = frame
+        self.problem = problem
+        where = self.path if frame is None else f"{self.path}, frame {frame}"
+        super().__init__(f"{where}: {problem}")
+
+
+def to_bgr_uint8(image: np.ndarray) -> np.ndarray:
+    """Any decoded still (gray, BGR, BGRA; 8 or 16 bit) -> BGR uint8, the one layout sources yield."""
+    image = to_uint8(image)
+    if image.ndim == 2:
+        return cv2.cvtColor(image, cv2.COLOR_GRAY2BGR)
+    if image.shape[2] == 4:
+        return cv2.cvtColor(image, cv2.COLOR_BGRA2BGR)
+    if image.shape[2] == 1:
+        return cv2.cvtColor(image[:, :, 0], cv2.COLOR_GRAY2BGR)
+    return image
+
+
+class FrameSource:
+    """Common surface of every footage reader: frame_count, fps, size (w, h), iter(), close()."""
+
+    path: Path
+    frame_count: int
+    fps: float
+    size: tuple[int, int]
+
+    def iter(self, start: int = 0, stop: int | None = None, step: int = 1) -> Iterator[np.ndarray]:
+        raise NotImplementedError
+
+    def __iter__(self) -> Iterator[np.ndarray]:
+        return self.iter()
+
+    def __len__(self) -> int:
+        return self.frame_count
+
+    def read(self, index: int) -> np.ndarray:
+        """One frame by index (seeks where the format allows; for sampling, not for playback)."""
+        if not 0 <= index < self.frame_count:
+            raise MediaError(self.path, f"frame index out of range 0..{self.frame_count - 1}", index)
+        for frame in self.iter(index, index + 1):
+            return frame
+        raise MediaError(self.path, "frame could not be decoded", index)
+
+    def close(self) -> None:
+        pass
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    def _range(self, start: int, stop: int | None, step: int) -> range:
+        if step < 1:
+            raise ValueError("step must be >= 1")
+        stop = self.frame_count if stop is None else min(stop, self.frame_count)
+        return range(max(0, start), stop, step)
+
+
+class ImageSequence(FrameSource):
+    """Numbered stills (frames/000000.png ...): a directory or a glob pattern, in numeric order."""
+
+    def __init__(self, path, fps: float | None = None):
+        self.pattern = str(path)
+        if os.path.isdir(path):
+            self.path = Path(path)
+            files = [p for p in self.path.iterdir() if p.suffix.lower() in IMAGE_SUFFIXES]
+        else:
+            self.path = Path(path)
+            files = [Path(p) for p in glob.glob(str(path)) if Path(p).suffix.lower() in IMAGE_SUFFIXES]
+        if not files:
+            raise MediaError(path, f"no image files ({', '.join(IMAGE_SUFFIXES)}) found")
+        self.paths = sorted(files, key=_natural_key)
+        self.frame_count = len(self.paths)
+        self.fps = float(fps) if fps else DEFAULT_SEQUENCE_FPS
+        first = self._load(0)
+        self.size = (int(first.shape[1]), int(first.shape[0]))
+
+    def _load(self, index: int) -> np.ndarray:
+        file = self.paths[index]
+        suffix = file.suffix.lower()
+        if suffix in (".jpg", ".jpeg"):
+            # libjpeg decodes a cut-off JPEG with only a warning (grey bottom rows), so check the
+            # end-of-image marker: a truncated copy must fail here, not train silently.
+            with open(file, "rb") as fh:
+                fh.seek(max(0, file.stat().st_size - 2))
+                if fh.read(2) != b"\xff\xd9":
+                    raise MediaError(file, "truncated JPEG (no end-of-image marker)", index)
+        image = cv2.imread(str(file), cv2.IMREAD_UNCHANGED)
+        if image is None:
+            raise MediaError(file, "unreadable or truncated image", index)
+        if image.dtype not in (np.uint8, np.uint16):
+            raise MediaError(file, f"pixel type {image.dtype} unsupported; expected 8- or 16-bit", index)
+        return to_bgr_uint8(image)
+
+    def iter(self, start=0, stop=None, step=1):
+        for index in self._range(start, stop, step):
+            image = self._load(index)
+            size = (image.shape[1], image.shape[0])
+            if size != self.size:
+                raise MediaError(self.paths[index], f"frame size {size} differs from the first frame's {self.size}", index)
+            yield image
+
+
+class OpenCVVideo(FrameSource):
+    """Video through OpenCV's FFmpeg backend (the default: fastest BGR path here)."""
+
+    def __init__(self, path):
+        self.path = Path(path)
+        self._cap = cv2.VideoCapture(str(path), cv2.CAP_FFMPEG)
+        if not self._cap.isOpened():
+            raise MediaError(path, "OpenCV cannot open this video (unknown container/codec or damaged file)")
+        self.frame_count = int(round(self._cap.get(cv2.CAP_PROP_FRAME_COUNT)))
+        self.fps = float(self._cap.get(cv2.CAP_PROP_FPS))
+        self.size = (int(self._cap.get(cv2.CAP_PROP_FRAME_WIDTH)), int(self._cap.get(cv2.CAP_PROP_FRAME_HEIGHT)))
+        self._next = 0
+        if self.frame_count <= 0 or self.size[0] <= 0:
+            self.close()
+            raise MediaError(path, "OpenCV reports no frames or no frame size")
+
+    def iter(self, start=0, stop=None, step=1):
+        wanted = self._range(start, stop, step)
+        if not wanted:
+            return
+        if self._next != wanted.start:
+            self._cap.set(cv2.CAP_PROP_POS_FRAMES, wanted.start)
+            self._next = wanted.start
+        for index in wanted:
+            while self._next < index:  # grab() decodes without the BGR conversion
+                if not self._cap.grab():
+                    raise _truncated(self, self._next)
+                self._next += 1
+            ok, frame = self._cap.read()
+            if not ok or frame is None:
+                raise _truncated(self, index)
+            self._next += 1
+            yield frame
+
+    def close(self):
+        if self._cap is not None:
+            self._cap.release()
+            self._cap = None
+
+
+class PyAVVideo(FrameSource):
+    """Video through PyAV (libav* directly): used where OpenCV's build cannot open the file."""
+
+    def __init__(self, path):
+        import av  # deferred: only needed for the fallback
+
+        self.path = Path(path)
+        try:
+            self._container = av.open(str(path))
+        except (av.error.FFmpegError, OSError) as exc:
+            raise MediaError(path, f"PyAV cannot open this video: {exc}") from None
+        if not self._container.streams.video:
+            self._container.close()
+            raise MediaError(path, "no video stream")
+        stream = self._container.streams.video[0]
+        stream.thread_type = "AUTO"
+        rate = stream.average_rate or stream.base_rate or 0
+        self.fps = float(rate)
+        count = int(stream.frames or 0)
+        if count <= 0:  # Matroska stores no frame count: derive it from the duration
+            if stream.duration is not None and stream.time_base is not None:
+                seconds = float(stream.duration * stream.time_base)
+            elif self._container.duration:
+                seconds = self._container.duration / 1_000_000
+            else:
+                seconds = 0.0
+            count = int(round(seconds * self.fps))
+        self.frame_count = count
+        self.size = (int(stream.codec_context.width), int(stream.codec_context.height))
+        self._stream = stream
+        if self.frame_count <= 0:
+            self.close()
+            raise MediaError(path, "PyAV reports no frames")
+
+    def iter(self, start=0, stop=None, step=1):
+        import av
+
+        wanted = self._range(start, stop, step)
+        if not wanted:
+            return
+        self._container.seek(0, stream=self._stream)
+        targets = iter(wanted)
+        target = next(targets)
+        index = 0
+        try:
+            for frame in self._container.decode(self._stream):
+                if index == target:
+                    yield frame.to_ndarray(format="bgr24")
+                    target = next(targets, None)
+                    if target is None:
+                        return
+                index += 1
+        except av.error.FFmpegError as exc:
+            raise MediaError(self.path, f"decode failed: {exc}", index) from None
+        raise _truncated(self, index)
+
+    def close(self):
+        if getattr(self, "_container", None) is not None:
+            self._container.close()
+            self._container = None
+
+
+def _truncated(source: FrameSource, index: int) -> MediaError:
+    return MediaError(
+        source.path,
+        f"truncated or damaged video: decoding stopped at frame {index} but the container declares "
+        f"{source.frame_count} frames",
+        index,
+    )
+
+
+def open_frames(path, fps: float | None = None, backend: str = "auto") -> FrameSource:
+    """Open a video file, an image directory or a glob of images as a streaming FrameSource.
+
+    backend: "auto" (OpenCV, then PyAV if OpenCV cannot open it), "opencv" or "pyav" (videos only).
+    fps: the rate of an image sequence (stills carry none); ignored for video.
+    """
+    if backend not in BACKENDS:
+        raise ValueError(f"backend must be one of {BACKENDS}, got {backend!r}")
+    text = str(path)
+    if os.path.isdir(text) or any(ch in text for ch in "*?["):
+        return ImageSequence(path, fps=fps)
+    if not os.path.exists(text):
+        raise MediaError(path, "file not found")
+    suffix = Path(text).suffix.lower()
+    if suffix in IMAGE_SUFFIXES:
+        return ImageSequence(path, fps=fps)
+    if backend == "pyav":
+        return PyAVVideo(path)
+    if backend == "opencv":
+        return OpenCVVideo(path)
+    try:
+        return OpenCVVideo(path)
+    except MediaError as first:
+        try:
+            return PyAVVideo(path)
+        except MediaError as second:
+            raise MediaError(path, f"unreadable video ({first.problem}; {second.problem})") from None
+
+
+def _natural_key(path: Path):
+    return [int(part) if part.isdigit() else part for part in re.split(r"(\d+)", path.name)]

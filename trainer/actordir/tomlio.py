@@ -1,0 +1,69 @@
+"""Reading and writing the small TOML files of an actor_dir (actor.toml, shot.toml, mesh.toml).
+
+Reading uses the standard library's tomllib. Writing covers exactly what those files hold (tables
+of strings, ints, floats, bools and flat arrays of them) so no extra dependency is needed. Must
+never write anything tomllib cannot read back to equal values.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+
+from trainer.actordir.atomic import atomic_write
+
+
+def _value(value) -> str:
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, int):
+        return str(value)
+    if isinstance(value, float):
+        if math.isnan(value):
+            return "nan"
+        if math.isinf(value):
+            return "inf" if value > 0 else "-inf"
+        return repr(value)  # repr is the shortest text that round-trips the double exactly
+    if isinstance(value, str):
+        escaped = value.replace("\\", "\\\\").replace('"', '\\"').replace("\n", "\\n").replace("\t", "\\t")
+        escaped = "".join(c if ord(c) >= 0x20 else f"\\u{ord(c):04x}" for c in escaped)
+        return f'"{escaped}"'
+    if isinstance(value, (list, tuple)):
+        return "[" + ", ".join(_value(v) for v in value) + "]"
+    if hasattr(value, "item"):  # numpy scalar
+        return _value(value.item())
+    raise TypeError(f"cannot write {type(value).__name__} to TOML")
+
+
+def dumps(data: dict) -> str:
+    """Top-level keys first, then one [table] per nested dict (one level deep, as our files need)."""
+    lines = []
+    tables = []
+    for key, value in data.items():
+        if isinstance(value, dict):
+            tables.append((key, value))
+        else:
+            lines.append(f"{key} = {_value(value)}")
+    for name, table in tables:
+        if lines:
+            lines.append("")
+        lines.append(f"[{name}]")
+        for key, value in table.items():
+            if isinstance(value, dict):
+                raise TypeError(f"TOML writer supports one table level; [{name}].{key} is a table")
+            lines.append(f"{key} = {_value(value)}")
+    return "\n".join(lines) + "\n"
+
+
+def write_toml(path, data: dict, header_comment: str = "") -> None:
+    text = dumps(data)
+    if header_comment:
+        text = "".join(f"# {line}\n" for line in header_comment.splitlines()) + text
+    with atomic_write(path, "w") as fh:
+        fh.write(text)
+
+
+def read_toml(path) -> dict:
+    """Parse a TOML file; raises tomllib.TOMLDecodeError or OSError for the caller to report."""
+    with open(path, "rb") as fh:
+        return tomllib.load(fh)
