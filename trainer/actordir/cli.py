@@ -1,0 +1,108 @@
+"""`trainer check ACTOR_DIR` and `trainer contact-sheet ACTOR_DIR --out sheet.png` (click commands).
+
+check prints every problem at once (file, shot, frame, field) and exits 1 if there is any; on a
+clean actor it prints a summary of the data. Must never import torch (these start instantly).
+"""
+
+from __future__ import annotations
+
+import sys
+import tomllib
+from collections import Counter
+
+import click
+
+DECODE_CHOICES = ("all", "ends", "none")
+
+
+def _load_config(ctx: click.Context, _param, value):
+    """Eager --config callback: the TOML file's values become defaults, so explicit flags still win."""
+    if not value:
+        return value
+    try:
+        with open(value, "rb") as fh:
+            data = tomllib.load(fh)
+    except (OSError, tomllib.TOMLDecodeError) as exc:
+        raise click.BadParameter(f"{value}: {exc}") from None
+    known = {p.name for p in ctx.command.params}
+    defaults = {}
+    for key, item in data.items():
+        name = key.replace("-", "_")
+        if name not in known or name == "config":
+            raise click.BadParameter(f"{value}: unknown key {key!r}; known: {sorted(k for k in known if k != 'config')}")
+        defaults[name] = item
+    ctx.default_map = {**(ctx.default_map or {}), **defaults}
+    return value
+
+
+def _config_option():
+    return click.option(
+        "--config", type=click.Path(exists=True, dir_okay=False), callback=_load_config, is_eager=True,
+        expose_value=False, help="TOML file of option values (keys as option names); flags override it.",
+    )
+
+
+@click.command(context_settings={"show_default": True, "help_option_names": ["-h", "--help"]})
+@click.argument("actor_dir", type=click.Path(file_okay=False, path_type=str))
+@click.option("--decode", type=click.Choice(DECODE_CHOICES), default="all",
+              help="Decode every frame (finds truncation anywhere), only the first and last frame of each shot, or none.")
+@click.option("--progress/--no-progress", default=True, help="Show a progress bar while decoding.")
+@_config_option()
+def check(actor_dir, decode, progress):
+    """Validate ACTOR_DIR and report every problem at once (exit status 1 if any)."""
+    from tqdm import tqdm
+
+    from trainer.actordir.actor import check_actor, count_frames_to_decode, load_actor
+
+    total = count_frames_to_decode(actor_dir, decode)
+    bar = tqdm(total=total, unit="frame", desc="decoding", disable=not progress or total == 0, file=sys.stderr,
+               dynamic_ncols=True)
+    try:
+        problems = check_actor(actor_dir, decode=decode, progress=bar.update)
+    finally:
+        bar.close()
+    if problems:
+        click.echo(f"{actor_dir}: {len(problems)} problem(s):", err=False)
+        for problem in problems:
+            click.echo(f"  - {problem}")
+        sys.exit(1)
+    actor = load_actor(actor_dir, decode="none")
+    click.echo(summary(actor))
+
+
+def summary(actor) -> str:
+    frames_by_kind = Counter()
+    for shot in actor.shots:
+        frames_by_kind[shot.kind] += shot.frame_count
+    total = actor.frame_count
+    mix = ", ".join(f"{kind} {frames_by_kind[kind]} ({100 * frames_by_kind[kind] / total:.0f}%)" for kind in sorted(frames_by_kind))
+    train = sum(s.frame_count for s in actor.train_shots)
+    val = sum(s.frame_count for s in actor.val_shots)
+    mesh = actor.template
+    regions = ", ".join(f"{n} {len(i)}" for n, i in mesh.regions.items()) or "none"
+    return "\n".join([
+        f"{actor.path}: OK, actor {actor.name!r}",
+        f"  {len(actor.shots)} shots: {len(actor.train_shots)} train ({train} frames), {len(actor.val_shots)} val ({val} frames)",
+        f"  {total} frames = {total / actor.fps / 60:.2f} min at {actor.fps:g} fps; by kind: {mix}",
+        f"  source {actor.source_size[0]}x{actor.source_size[1]} px, crop {actor.crop.as_tuple()} (x, y, w, h)",
+        f"  template {mesh.vertex_count} vertices ({int(mesh.mask.sum())} animated), {len(mesh.triangles)} triangles; regions: {regions}",
+    ])
+
+
+@click.command("contact-sheet", context_settings={"show_default": True, "help_option_names": ["-h", "--help"]})
+@click.argument("actor_dir", type=click.Path(exists=True, file_okay=False, path_type=str))
+@click.option("--out", "out_path", type=click.Path(dir_okay=False, path_type=str), default="contact_sheet.png",
+              help="PNG to write.")
+@click.option("--per-kind", type=click.IntRange(1, 16), default=4, help="Sample frames per shot kind.")
+@click.option("--input-hw", type=(int, int), default=(240, 320), metavar="ROWS COLS",
+              help="Network input size for the preprocessed column.")
+@click.option("--thumb-height", type=click.IntRange(64, 2000), default=320, help="Height of each raw thumbnail (px).")
+@_config_option()
+def contact_sheet(actor_dir, out_path, per_kind, input_hw, thumb_height):
+    """Save a PNG of sample frames per shot kind: raw (crop drawn) beside the preprocessed network input."""
+    from trainer.actordir.actor import load_actor
+    from trainer.actordir.contact_sheet import write_contact_sheet
+
+    actor = load_actor(actor_dir)
+    write_contact_sheet(actor, out_path, per_kind=per_kind, out_hw=tuple(input_hw), thumb_height=thumb_height)
+    click.echo(f"wrote {out_path}")
