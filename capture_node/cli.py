@@ -1,0 +1,237 @@
+"""`capture-node run | check-crop | take-info`: the capture node's command line (click).
+
+    capture-node check-crop --source synth:actors/synthA --out crop.png
+    capture-node run --source cam:0 --model model.onnx --take takes/T001
+    capture-node run --source synth:actors/synthA:pangram_01 --fast --lossless tcp://127.0.0.1:5552 --take takes/T2
+    capture-node take-info takes/T001
+
+Config file (--config): top-level keys apply to every command, a [run] / [check-crop] table to that command
+only; keys are the long option names. Flags override the file. This module only parses options and
+wires the parts together; it must never hold capture logic of its own.
+"""
+
+import json
+import signal
+import sys
+import threading
+import tomllib
+from pathlib import Path
+
+import click
+
+from capture_node.crop import (
+    CropConfigError,
+    check_against_source,
+    crop_picture,
+    parse_hw,
+    resolve_crop,
+    write_png,
+)
+from capture_node.node import (
+    DEFAULT_LOSSLESS,
+    DEFAULT_PREVIEW,
+    DEFAULT_PUBLISH,
+    CaptureConfig,
+    CaptureError,
+    CaptureNode,
+)
+from capture_node.sources import SOURCE_SPEC_HELP, SourceConfigError, SourceError, open_source
+from capture_node.take import TakeError, TakeReader
+from capture_node.timing import TimecodeSettings, parse_rate
+
+CONTEXT = {"show_default": True, "help_option_names": ["-h", "--help"], "max_content_width": 110}
+
+
+def _load_config(ctx: click.Context, _param, value):
+    """Eager --config callback: the file's values become the command's defaults, so flags still win."""
+    if value is None:
+        return None
+    path = Path(value)
+    try:
+        data = tomllib.loads(path.read_text())
+    except (OSError, tomllib.TOMLDecodeError) as error:
+        raise click.BadParameter(f"{path}: {error}") from None
+    command = ctx.command.name
+    flat = {k: v for k, v in data.items() if not isinstance(v, dict)}
+    if isinstance(data.get(command), dict):
+        flat.update(data[command])
+    known = {p.name for p in ctx.command.params}
+    defaults = {}
+    for key, val in flat.items():
+        name = key.replace("-", "_")
+        if name not in known:
+            raise click.BadParameter(f"{path}: unknown key {key!r} for `capture-node {command}`; known: "
+                                     f"{sorted(k.replace('_', '-') for k in known if k != 'config')}")
+        defaults[name] = val
+    ctx.default_map = {**(ctx.default_map or {}), **defaults}
+    return path
+
+
+def _source_options(function):
+    options = [
+        click.option("--config", type=click.Path(exists=True, dir_okay=False), callback=_load_config, is_eager=True,
+                     expose_value=False, help="TOML file of option values (flags override)."),
+        click.option("--source", required=True, help=f"Frame source: {SOURCE_SPEC_HELP}."),
+        click.option("--crop", default=None, metavar="X,Y,W,H", help="Crop rectangle in source pixels "
+                     "(default: from --model, else --actor, else the synthetic shot's actor)."),
+        click.option("--model", type=click.Path(dir_okay=False), default=None,
+                     help="model.onnx: crop and network input size from its metadata."),
+        click.option("--actor", type=click.Path(), default=None, help="actor_dir (or its actor.toml): crop from it."),
+        click.option("--out-hw", default=None, metavar="ROWSxCOLS",
+                     help="Network input size (default: the model's, else 240x320)."),
+        click.option("--fps", type=click.FloatRange(min=0.1), default=None,
+                     help="Override the source's frame rate (image sequences carry none; default 30)."),
+    ]
+    for option in reversed(options):
+        function = option(function)
+    return function
+
+
+@click.group(context_settings=CONTEXT)
+def main():
+    """facecap capture node: grab head-cam frames, preprocess them, record takes, publish to the solver."""
+
+
+@main.command("run", context_settings=CONTEXT)
+@_source_options
+@click.option("--publish", default=DEFAULT_PUBLISH, help="Latest-only frame PUB for the live solver ('' = off).")
+@click.option("--preview", default=DEFAULT_PREVIEW, help="Preview picture + heartbeat PUB for viewers ('' = off).")
+@click.option("--preview-hz", type=click.FloatRange(min=0), default=5.0, help="Preview pictures per second.")
+@click.option("--lossless", default=None, metavar="ENDPOINT",
+              help=f"Also PUSH every frame in order for an offline solver, e.g. {DEFAULT_LOSSLESS}.")
+@click.option("--take", type=click.Path(file_okay=False), default=None, help="Record a take into this new directory.")
+@click.option("--raw/--no-raw", default=False, help="Record the raw source frames in the take too.")
+@click.option("--realtime/--fast", default=True, help="Play recordings at their frame rate, or as fast as possible.")
+@click.option("--frames", type=click.IntRange(min=1), default=None, help="Stop after N frames (default: until the "
+              "source ends, or Ctrl-C).")
+@click.option("--timecode", "tc_mode", type=click.Choice(["clock", "start"]), default="clock",
+              help="SMPTE timecode from the host's clock (time of day), or from --tc-start.")
+@click.option("--tc-start", default=None, metavar="HH:MM:SS:FF", help="Start timecode (';' before FF = drop-frame).")
+@click.option("--tc-rate", default="30", help="Timecode rate: 24, 25, 30, 29.97, 30000/1001, 60 ...")
+@click.option("--segment-frames", type=click.IntRange(min=1), default=900, help="Frames per take segment file.")
+@click.option("--drain-s", type=click.FloatRange(min=0), default=10.0,
+              help="At the end, keep pushing the lossless backlog this long.")
+@click.option("--heartbeat-s", type=click.FloatRange(min=0.05), default=1.0, help="Heartbeat period when idle.")
+@click.option("--progress/--no-progress", default=True, help="Show a tqdm status line.")
+def run_command(source, crop, model, actor, out_hw, fps, publish, preview, preview_hz, lossless, take, raw, realtime,
+                frames, tc_mode, tc_start, tc_rate, segment_frames, drain_s, heartbeat_s, progress):
+    """Capture: source -> preprocess -> take + solver + preview, printing frames captured/published/recorded."""
+    try:
+        timecode = TimecodeSettings(mode="start" if tc_start else tc_mode,
+                                    rate=parse_rate(tc_rate), start=tc_start)
+    except ValueError as error:
+        raise click.BadParameter(str(error)) from None
+    config = CaptureConfig(source=source, realtime=realtime, fps=fps, crop=crop, model=model, actor=actor,
+                           out_hw=parse_hw(out_hw) if out_hw else None, publish=publish or None,
+                           preview=preview or None, preview_hz=preview_hz, lossless=lossless or None, take=take,
+                           raw=raw, frames=frames, timecode=timecode, heartbeat_s=heartbeat_s, drain_s=drain_s,
+                           segment_frames=segment_frames)
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=frames, unit="frame", dynamic_ncols=True, file=sys.stderr, mininterval=0.5)
+
+    def on_event(text):
+        (bar.write if bar is not None else click.echo)(f"capture-node: {text}", file=sys.stderr)
+
+    def on_frame(counts):
+        if bar is not None:
+            bar.update(counts.captured - bar.n)
+            if counts.captured % 15 == 0:
+                bar.set_postfix_str(f"pub {counts.published} rec {counts.recorded} push {counts.pushed}", refresh=False)
+
+    node = CaptureNode(config, on_event=on_event, on_frame=on_frame)
+    stop = threading.Event()
+
+    def request_stop(signum, _frame):
+        if stop.is_set():
+            raise KeyboardInterrupt
+        stop.set()
+        node.stop()
+
+    signal.signal(signal.SIGINT, request_stop)
+    signal.signal(signal.SIGTERM, request_stop)
+    try:
+        counts = node.run()
+        code = 0
+    except CaptureError as error:
+        counts, code = error.counts, 3
+        on_event(f"ERROR: {error}")
+    except (SourceConfigError, CropConfigError, SourceError, TakeError, OSError) as error:
+        if bar is not None:
+            bar.close()
+        raise click.ClickException(str(error)) from None
+    finally:
+        if bar is not None:
+            bar.close()
+    if counts is not None:
+        click.echo(f"capture-node: {counts.line()} in {counts.elapsed_s:.1f} s"
+                   + (f"; take {take}" if take else ""))
+        click.echo(json.dumps({"counts": vars(counts), "endpoints": node.endpoints}), err=True)
+    sys.exit(code)
+
+
+@main.command("check-crop", context_settings=CONTEXT)
+@_source_options
+@click.option("--out", "out_path", type=click.Path(dir_okay=False), default="check-crop.png",
+              help="PNG to write: the source frame with the rectangle, and the network input beside it.")
+@click.option("--frame", "frame_index", type=click.IntRange(min=0), default=0, help="Which frame of the source.")
+def check_crop_command(source, crop, model, actor, out_hw, fps, out_path, frame_index):
+    """Write a PNG showing the crop rectangle on a source frame and the preprocessed crop beside it."""
+    try:
+        src = open_source(source, realtime=False, fps=fps)
+        src.open()
+        try:
+            frame = None
+            for i, item in enumerate(src):
+                frame = item
+                if i >= frame_index:
+                    break
+            if frame is None:
+                raise click.ClickException(f"{source}: delivered no frame")
+            choice = resolve_crop(crop, model, actor, src.crop_hint, parse_hw(out_hw) if out_hw else None)
+            size = (frame.image.shape[1], frame.image.shape[0])
+            check_against_source(choice, size)
+        finally:
+            src.close()
+        picture = crop_picture(frame.image, choice.crop, choice.out_hw,
+                               label=f"{source} frame {frame.index}; crop from {choice.origin}")
+        write_png(out_path, picture)
+    except (SourceConfigError, SourceError, CropConfigError, OSError) as error:
+        raise click.ClickException(str(error)) from None
+    click.echo(f"{out_path}: crop {choice.crop} on {size[0]}x{size[1]} frame {frame.index}, "
+               f"network input {choice.out_hw[0]}x{choice.out_hw[1]} (crop from {choice.origin})")
+
+
+@main.command("take-info", context_settings=CONTEXT)
+@click.argument("take_dir", type=click.Path(exists=True, file_okay=False))
+@click.option("--verify/--no-verify", default=False, help="Read every record and check its CRC.")
+@click.option("--json", "as_json", is_flag=True, help="Print the summary as JSON.")
+def take_info_command(take_dir, verify, as_json):
+    """Summarise a take (frames, crop, state; after a crash: what was recovered)."""
+    try:
+        reader = TakeReader(take_dir)
+        summary = reader.summary()
+        if verify:
+            count = 0
+            for frame in reader:
+                count += 1
+                last = frame.header
+            summary["verified_frames"] = count
+            summary["last_timecode"] = str(last.timecode) if count and last.timecode else None
+    except TakeError as error:
+        raise click.ClickException(str(error)) from None
+    if as_json:
+        click.echo(json.dumps(summary, indent=1))
+        return
+    for key, value in summary.items():
+        if key == "problems":
+            for problem in value:
+                click.echo(f"problem: {problem}")
+        else:
+            click.echo(f"{key}: {value}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,91 @@
+"""Frame stamping: sequence numbers, monotonic capture time and SMPTE timecode for each captured frame.
+
+Two timecode modes, chosen once per run:
+- "clock": the time of day of the capture host's wall clock (what a slate or jam-synced box shows when the
+  host is NTP/PTP-synced), counted in frames of the given rate;
+- "start": a given start timecode plus the source's own frame index (a file plays from its first frame
+  at the start timecode; a live camera counts frames as they arrive, so a dropped frame leaves a gap).
+Must never touch a source, a socket or the disk; it only turns numbers into a protocol.Header.
+"""
+
+import datetime as dt
+import random
+from dataclasses import dataclass
+from fractions import Fraction
+
+from protocol import Header, Timecode
+
+
+def parse_rate(text: str | float | int) -> tuple[int, int]:
+    """"30", "29.97", "30000/1001", "25" -> (num, den). 29.97 and 59.94 mean the NTSC rationals."""
+    if isinstance(text, int | float):
+        text = repr(text)
+    text = str(text).strip()
+    try:
+        if "/" in text:
+            num, den = (int(p) for p in text.split("/"))
+            return num, den
+        value = Fraction(text)
+    except ValueError:
+        raise ValueError(f"timecode rate {text!r}: expected a number such as 30, 29.97 or 30000/1001") from None
+    for ntsc in (Fraction(24000, 1001), Fraction(30000, 1001), Fraction(60000, 1001)):
+        if abs(float(value) - float(ntsc)) < 0.006:
+            return ntsc.numerator, ntsc.denominator
+    value = value.limit_denominator(1001)
+    return value.numerator, value.denominator
+
+
+@dataclass
+class TimecodeSettings:
+    mode: str = "clock"  # "clock" | "start"
+    rate: tuple[int, int] = (30, 1)
+    start: str | None = None  # "HH:MM:SS:FF" (";" before FF for drop-frame), mode "start" only
+    drop_frame: bool = False
+
+    def __post_init__(self):
+        if self.mode not in ("clock", "start"):
+            raise ValueError(f"timecode mode {self.mode!r}: expected 'clock' or 'start'")
+        if self.mode == "start" and not self.start:
+            raise ValueError("timecode mode 'start' needs a start timecode such as 01:00:00:00")
+        if self.start and ";" in self.start:
+            self.drop_frame = True
+        # Validates the rate (and drop-frame legality) once, at configuration time, not per frame.
+        Timecode.from_frame_count(0, *self.rate, self.drop_frame)
+
+
+class FrameStamper:
+    """Gives every frame of one capture stream its Header: seq +1 per frame, never reused in a run."""
+
+    def __init__(self, settings: TimecodeSettings | None = None, stream: int | None = None):
+        self.settings = settings or TimecodeSettings()
+        # A fresh random stream id per run lets a receiver tell a restart from a sequence gap.
+        self.stream = stream if stream is not None else random.getrandbits(64)
+        self.next_seq = 0
+        self._start_count = 0
+        if self.settings.mode == "start":
+            self._start_count = Timecode.parse(self.settings.start, *self.settings.rate).to_frame_count()
+
+    @property
+    def last_seq(self) -> int:
+        return max(self.next_seq - 1, 0)
+
+    def timecode(self, t_wall_ns: int, source_index: int) -> Timecode:
+        s = self.settings
+        if s.mode == "start":
+            return Timecode.from_frame_count(self._start_count + source_index, *s.rate, s.drop_frame)
+        local = dt.datetime.fromtimestamp(t_wall_ns / 1e9).astimezone()
+        midnight = local.replace(hour=0, minute=0, second=0, microsecond=0)
+        seconds_today = Fraction((local - midnight) // dt.timedelta(microseconds=1), 1_000_000)
+        # Frames actually elapsed since midnight at the real rate; from_frame_count applies drop-frame.
+        count = int(seconds_today * Fraction(*s.rate))
+        return Timecode.from_frame_count(count, *s.rate, s.drop_frame)
+
+    def stamp(self, t_capture_ns: int, t_wall_ns: int, source_index: int) -> Header:
+        header = Header(stream=self.stream, seq=self.next_seq, t_capture_ns=t_capture_ns, t_wall_ns=t_wall_ns,
+                        timecode=self.timecode(t_wall_ns, source_index))
+        self.next_seq += 1
+        return header
+
+    def idle_header(self, t_capture_ns: int, t_wall_ns: int) -> Header:
+        """For heartbeats: repeats the last data seq so a receiver never counts a gap."""
+        return Header(stream=self.stream, seq=self.last_seq, t_capture_ns=t_capture_ns, t_wall_ns=t_wall_ns)

@@ -1,0 +1,1 @@
+"""Tests of the capture node: sources, takes, publishing, the CLI."""
