@@ -141,8 +141,12 @@ def online(model_path, int8_path, provider, threads, spin, expect_topology, log_
               help="Frames per inference run; 0 = measure a few sizes and take the fastest.")
 @click.option("--formats", default="pc2,npy", help="Comma-separated outputs: pc2, npy, obj (OBJ sequence).")
 @click.option("--restart", is_flag=True, help="Ignore partial results of an interrupted run and start over.")
+@click.option("--crop", default=None, metavar="X,Y,W,H",
+              help="Crop rectangle in source pixels for footage not shot at the card's source size "
+                   "(default: the model card's crop).")
+@click.option("--progress/--no-progress", default=True, help="Show a progress bar per input.")
 def batch(model_path, int8_path, provider, threads, spin, expect_topology, log_level, inputs, out_dir, batch_size,
-          formats, restart):
+          formats, restart, crop, progress):
     """Solve every frame of videos, image sequences or recorded takes, in order, into point caches."""
     from solver_node.batch import BatchError, parse_formats, solve_inputs
 
@@ -151,12 +155,23 @@ def batch(model_path, int8_path, provider, threads, spin, expect_topology, log_l
         format_list = parse_formats(formats)
     except ValueError as error:
         raise click.BadParameter(str(error), param_hint="--formats") from None
+    crop_rect = None
+    if crop is not None:
+        from capture_node.preprocess import Crop, PreprocessError
+
+        try:
+            crop_rect = Crop.parse(crop).as_tuple()
+        except PreprocessError as error:
+            raise click.BadParameter(str(error), param_hint="--crop") from None
     model = _open_model(model_path, int8_path, provider, threads, spin, expect_topology)
     try:
         results = solve_inputs(model, [Path(p) for p in inputs], Path(out_dir), batch_size=batch_size,
-                               formats=format_list, restart=restart)
+                               formats=format_list, restart=restart, crop=crop_rect, progress=progress)
     except BatchError as error:
         raise click.ClickException(str(error)) from None
+    except KeyboardInterrupt:
+        raise click.ClickException("interrupted; solved frames are kept in the .partial files; rerun the same "
+                                   "command to resume") from None
     for result in results:
         click.echo(f"{result.source}: {result.frames} frames -> {', '.join(str(p) for p in result.outputs)}")
 

@@ -1,0 +1,280 @@
+"""Batch mode: every frame of videos, image sequences or recorded takes, in order, into point caches.
+
+Per input: a producer thread decodes and preprocesses (capture_node.media + capture_node.preprocess with
+the card's crop, or capture_node.take.TakeReader frames) into batches while the model solves the previous
+one; results stream into `<out>/<name>.pc2.partial` (trainer.actordir.PC2Writer), which doubles as the
+resume journal: a rerun after a crash or kill continues after the last complete sample. When the input
+is exhausted the frame count is checked against the source, the PC2 is renamed into place and the
+.npy / OBJ sequence are written from it (each via a temporary name). Must never leave a final-named
+file that is incomplete, nor write a cache whose frame count differs from its input's.
+"""
+
+import logging
+import queue
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from solver_node.model import SolverModel
+
+log = logging.getLogger("solver_node.batch")
+
+FORMATS = ("pc2", "npy", "obj")
+FLUSH_INTERVAL_S = 2.0  # how much solved work a kill can cost at most
+PREFETCH_BATCHES = 3
+NPY_COPY_FRAMES = 1024  # frames per chunk when the .npy is written from the finished PC2
+CPU_BATCH_CANDIDATES = (1, 4, 8, 16)
+GPU_BATCH_CANDIDATES = (8, 32, 64, 128)
+
+
+class BatchError(RuntimeError):
+    """An input that cannot be solved completely; names the file and, where known, the frame."""
+
+
+@dataclass
+class BatchResult:
+    source: Path
+    frames: int
+    outputs: list[Path] = field(default_factory=list)
+    resumed_from: int = 0
+    skipped: bool = False  # already complete from an earlier run
+
+
+def parse_formats(text: str) -> list[str]:
+    names = list(dict.fromkeys(n.strip() for n in text.split(",") if n.strip()))
+    unknown = [n for n in names if n not in FORMATS]
+    if unknown or not names:
+        raise ValueError(f"formats {names!r}: expected a comma-separated subset of {list(FORMATS)}")
+    return names
+
+
+# --- inputs ---------------------------------------------------------------------------------------
+
+
+class _Input:
+    """One input, seen as a sequence of preprocessed (H, W) uint8 images: frame_count and iter(start)."""
+
+    def __init__(self, path: Path, model: SolverModel, crop=None):
+        self.path = path
+        self.hw = tuple(model.input_hw)
+        self._take = None
+        self._source = None
+        if path.is_dir() and _is_take(path):
+            from capture_node.take import TakeError, TakeReader
+
+            try:
+                self._take = TakeReader(path)
+            except TakeError as error:
+                raise BatchError(str(error)) from None
+            for problem in self._take.problems:
+                log.warning("%s: %s", path, problem)
+            if tuple(self._take.image_hw) == self.hw:
+                self._kind = "frames"
+            elif self._take.has_raw:
+                self._kind = "raw"  # preprocess the raw camera frames with the model's crop instead
+            else:
+                raise BatchError(f"{path}: take frames are {self._take.image_hw[0]}x{self._take.image_hw[1]} but "
+                                 f"the model takes {self.hw[0]}x{self.hw[1]} and the take has no raw frames to "
+                                 f"preprocess again")
+            self.frame_count = self._take.frame_count
+            self.crop = tuple(crop) if crop else tuple(self._take.crop)
+        else:
+            from capture_node.media import MediaError, open_frames
+
+            try:
+                self._source = open_frames(path)
+            except MediaError as error:
+                raise BatchError(str(error)) from None
+            self.frame_count = self._source.frame_count
+            self.crop = tuple(crop) if crop else tuple(model.card.crop)
+            size = tuple(self._source.size)
+            if crop is None and size != tuple(model.card.source_size):
+                raise BatchError(f"{path}: frames are {size[0]}x{size[1]} but the model was trained on "
+                                 f"{model.card.source_size[0]}x{model.card.source_size[1]} footage (card source_size)"
+                                 f" with crop {self.crop}; pass --crop x,y,w,h for this footage")
+            x, y, w, h = self.crop
+            if x < 0 or y < 0 or x + w > size[0] or y + h > size[1]:
+                raise BatchError(f"{path}: crop {self.crop} does not fit inside the {size[0]}x{size[1]} frames")
+        self.name = path.stem if path.is_file() else path.name
+
+    def iter(self, start: int):
+        from capture_node.preprocess import preprocess
+
+        if self._take is not None:
+            for frame in self._take.iter(start, kind=self._kind):
+                image = frame.image
+                if self._kind == "raw":
+                    image = preprocess(image, self.crop, self.hw)
+                elif image.ndim == 3:
+                    image = image[:, :, 0]
+                yield image
+        else:
+            for frame in self._source.iter(start):
+                yield preprocess(frame, self.crop, self.hw)
+
+    def close(self):
+        if self._source is not None:
+            self._source.close()
+
+
+def _is_take(path: Path) -> bool:
+    from capture_node.take import MANIFEST
+
+    return (path / MANIFEST).is_file()
+
+
+def _producer(source: _Input, start: int, batch_size: int, out: queue.Queue, stop: threading.Event):
+    """Decode + preprocess into (first_index, images (N, H, W)) batches; None at the end, an exception on error."""
+    try:
+        images, first, index = [], start, start
+        for image in source.iter(start):
+            if stop.is_set():
+                return
+            images.append(image)
+            index += 1
+            if len(images) == batch_size:
+                out.put((first, np.stack(images)))
+                images, first = [], index
+        if images:
+            out.put((first, np.stack(images)))
+        out.put(None)
+    except Exception as error:  # handed to the solving thread, which reports it with the file name
+        out.put(error)
+
+
+# --- solving --------------------------------------------------------------------------------------
+
+
+def solve_inputs(model: SolverModel, inputs: list[Path], out_dir: Path, *, batch_size: int = 0,
+                 formats=("pc2", "npy"), restart: bool = False, crop=None, progress: bool = True) -> list[BatchResult]:
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    sources = [_Input(Path(p), model, crop) for p in inputs]
+    names = [s.name for s in sources]
+    duplicates = sorted({n for n in names if names.count(n) > 1})
+    if duplicates:
+        raise BatchError(f"inputs {duplicates} would write the same output names; give them distinct names")
+    if batch_size <= 0:
+        gpu = model.provider != "CPUExecutionProvider"
+        batch_size = model.choose_batch_size(GPU_BATCH_CANDIDATES if gpu else CPU_BATCH_CANDIDATES)
+        log.info("batch size %d (fastest measured)", batch_size)
+    model.warm_up({1, batch_size})
+    results = []
+    for source in sources:
+        try:
+            results.append(_solve_one(model, source, out_dir, batch_size, list(formats), restart, progress))
+        finally:
+            source.close()
+    return results
+
+
+def _solve_one(model, source: _Input, out_dir: Path, batch_size: int, formats: list[str], restart: bool,
+               progress: bool) -> BatchResult:
+    from trainer.actordir.pointcache import PC2Writer, PointCacheError, read_pc2_header
+
+    pc2_path = out_dir / f"{source.name}.pc2"
+    outputs = _output_paths(out_dir, source.name, formats)
+    result = BatchResult(source.path, source.frame_count, outputs)
+    if not restart and all(p.exists() for p in outputs) and pc2_path.exists():
+        if read_pc2_header(pc2_path)["sample_count"] == source.frame_count:
+            log.info("%s: already solved (%d frames in %s); skipping", source.path, source.frame_count, pc2_path)
+            result.skipped = True
+            return result
+    vertex_count = model.card.vertex_count
+    try:
+        writer = PC2Writer(pc2_path, vertex_count, resume=not restart)
+    except PointCacheError as error:
+        raise BatchError(f"{error}; rerun with --restart to discard it") from None
+    start = writer.sample_count
+    if start > source.frame_count:
+        writer.abandon()
+        raise BatchError(f"{writer.partial} holds {start} frames but {source.path} has only {source.frame_count}; "
+                         f"it belongs to other footage: rerun with --restart")
+    result.resumed_from = start
+    if start:
+        log.info("%s: resuming after frame %d of %d", source.path, start, source.frame_count)
+
+    batches: queue.Queue = queue.Queue(maxsize=PREFETCH_BATCHES)
+    stop = threading.Event()
+    producer = threading.Thread(target=_producer, args=(source, start, batch_size, batches, stop),
+                                name=f"decode-{source.name}", daemon=True)
+    producer.start()
+    bar = tqdm(total=source.frame_count, initial=start, unit="frame", desc=source.name, disable=not progress,
+               dynamic_ncols=True, smoothing=0.1)
+    done = start
+    last_flush = time.monotonic()
+    try:
+        while True:
+            item = batches.get()
+            if item is None:
+                break
+            if isinstance(item, Exception):
+                raise BatchError(f"{source.path}: reading frames after frame {done} failed: {item}") from item
+            first, images = item
+            if first != done:
+                raise BatchError(f"{source.path}: internal order error, expected frame {done}, got {first}")
+            vertices, _ = model.solve(images)
+            writer.append(vertices)
+            done += len(images)
+            bar.update(len(images))
+            if time.monotonic() - last_flush > FLUSH_INTERVAL_S:
+                writer.flush()
+                last_flush = time.monotonic()
+        if done != source.frame_count or writer.sample_count != source.frame_count:
+            raise BatchError(f"{source.path}: {source.frame_count} frames declared but {done} decoded and "
+                             f"{writer.sample_count} solved; the cache stays partial ({writer.partial})")
+        writer.close()
+    except BaseException:
+        stop.set()
+        _drain(batches)
+        writer.abandon()  # the .partial keeps every solved frame for the next run to resume from
+        raise
+    finally:
+        bar.close()
+        producer.join(timeout=5)
+    written = read_pc2_header(pc2_path)["sample_count"]
+    if written != source.frame_count:
+        raise BatchError(f"{pc2_path}: {written} samples after closing, expected {source.frame_count}")
+    _write_derived(model, pc2_path, out_dir, source.name, formats)
+    if "pc2" not in formats:
+        pc2_path.unlink()
+    log.info("%s: %d frames -> %s", source.path, source.frame_count, ", ".join(map(str, outputs)))
+    return result
+
+
+def _output_paths(out_dir: Path, name: str, formats: list[str]) -> list[Path]:
+    paths = {"pc2": out_dir / f"{name}.pc2", "npy": out_dir / f"{name}.npy", "obj": out_dir / f"{name}_obj"}
+    return [paths[f] for f in formats]
+
+
+def _write_derived(model, pc2_path: Path, out_dir: Path, name: str, formats: list[str]) -> None:
+    """The .npy and OBJ sequence, from the finished PC2 (memory-mapped, chunked: never the whole shot in RAM)."""
+    from trainer.actordir.mesh import Mesh, write_obj_sequence
+    from trainer.actordir.pointcache import NpyStreamWriter, read_pc2
+
+    vertices = read_pc2(pc2_path)
+    if "npy" in formats:
+        writer = NpyStreamWriter(out_dir / f"{name}.npy", model.card.vertex_count)
+        try:
+            for i in range(0, len(vertices), NPY_COPY_FRAMES):
+                writer.append(vertices[i:i + NPY_COPY_FRAMES])
+            writer.close()
+        except BaseException:
+            writer.abandon()
+            raise
+    if "obj" in formats:
+        card = model.card
+        mesh = Mesh(card.rest, card.triangles.astype(np.int32), card.mask.astype(bool), dict(card.regions))
+        write_obj_sequence(out_dir / f"{name}_obj", vertices, mesh, overwrite=True)
+
+
+def _drain(q: queue.Queue) -> None:
+    while True:
+        try:
+            q.get_nowait()
+        except queue.Empty:
+            return

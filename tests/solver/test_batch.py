@@ -1,0 +1,170 @@
+"""Batch mode on real footage files: exactness against online mode, resume after a kill, atomic outputs."""
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import zmq
+
+from capture_node.media import open_frames
+from capture_node.preprocess import preprocess
+from protocol import encode
+from solver_node.batch import BatchError, solve_inputs
+from solver_node.model import SolverModel
+from solver_node.online import OnlineConfig, OnlineSolver
+from tests.solver.helpers import bound_socket, make_frame, receive, subscriber
+from trainer.actordir.mesh import read_obj_sequence
+from trainer.actordir.pointcache import read_npy, read_pc2, read_pc2_header
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+def face_like_frames(count: int, size_wh, seed: int = 0) -> np.ndarray:
+    """(count, h, w, 3) BGR frames: a lit ellipse 'face' whose mouth opens and eyes move over time."""
+    w, h = size_wh
+    rng = np.random.default_rng(seed)
+    frames = np.empty((count, h, w, 3), np.uint8)
+    background = rng.integers(20, 60, (h, w, 3), dtype=np.uint8)
+    for t in range(count):
+        image = background.copy()
+        cv2.ellipse(image, (w // 2, h // 2), (w // 4, h // 3), 0, 0, 360, (150, 170, 200), -1)
+        open_px = int(4 + 10 * (0.5 + 0.5 * np.sin(t / 5)))
+        cv2.ellipse(image, (w // 2, int(h * 0.68)), (w // 10, open_px), 0, 0, 360, (40, 30, 90), -1)
+        gaze = int(3 * np.sin(t / 7))
+        for side in (-1, 1):
+            cv2.circle(image, (w // 2 + side * w // 9 + gaze, int(h * 0.42)), 5, (20, 20, 20), -1)
+        frames[t] = image
+    return frames
+
+
+def write_png_sequence(directory: Path, frames: np.ndarray) -> Path:
+    directory.mkdir(parents=True)
+    for i, frame in enumerate(frames):
+        cv2.imwrite(str(directory / f"{i:06d}.png"), frame)
+    return directory
+
+
+def write_video(path: Path, frames: np.ndarray, fps: float = 30.0) -> Path:
+    h, w = frames.shape[1:3]
+    writer = cv2.VideoWriter(str(path), cv2.VideoWriter_fourcc(*"mp4v"), fps, (w, h))
+    for frame in frames:
+        writer.write(frame)
+    writer.release()
+    return path
+
+
+@pytest.fixture(scope="module")
+def model(tiny_model):
+    return SolverModel(tiny_model[0], provider="cpu")
+
+
+def reference_images(path: Path, model) -> np.ndarray:
+    with open_frames(path) as source:
+        return np.stack([preprocess(f, model.card.crop, model.input_hw) for f in source])
+
+
+def online_lossless(model, images: np.ndarray) -> np.ndarray:
+    """The same frames through the online node (lossless PUSH/PULL), as the published f32 vertices."""
+    context = zmq.Context()
+    try:
+        push, endpoint = bound_socket(context, zmq.PUSH)
+        node = OnlineSolver(model, OnlineConfig(frames=endpoint, publish="tcp://127.0.0.1:*",
+                                                control="tcp://127.0.0.1:*", frames_pattern="pull", lossless=True,
+                                                heartbeat_s=0.05), context).start()
+        try:
+            sub = subscriber(context, node.endpoints["publish"], ["verts/f32", "heartbeat"])
+            while receive(sub, 2).__class__.__name__ != "Heartbeat":
+                pass
+            for seq, image in enumerate(images):
+                push.send(encode(make_frame(seq, image)))
+            out = {}
+            deadline = time.monotonic() + 10
+            while len(out) < len(images) and time.monotonic() < deadline:
+                message = receive(sub, 0.5)
+                if message is not None and message.__class__.__name__ == "VertexFrame":
+                    out[message.source_seq] = np.array(message.data)
+            assert sorted(out) == list(range(len(images)))
+            return np.stack([out[i] for i in range(len(images))])
+        finally:
+            node.stop()
+    finally:
+        context.destroy(linger=0)
+
+
+def test_batch_equals_online_for_video_and_image_sequence(model, tmp_path):
+    frames = face_like_frames(37, model.card.source_size)
+    video = write_video(tmp_path / "shot_a.mp4", frames)
+    sequence = write_png_sequence(tmp_path / "shot_b", frames[:23])
+    results = solve_inputs(model, [video, sequence], tmp_path / "out", batch_size=8,
+                           formats=["pc2", "npy", "obj"], progress=False)
+    assert [r.frames for r in results] == [37, 23]
+    for path, result in ((video, results[0]), (sequence, results[1])):
+        name = result.outputs[0].stem
+        pc2 = read_pc2(tmp_path / "out" / f"{name}.pc2")
+        npy = read_npy(tmp_path / "out" / f"{name}.npy")
+        objs = read_obj_sequence(tmp_path / "out" / f"{name}_obj")
+        images = reference_images(path, model)
+        assert len(pc2) == len(npy) == len(objs) == len(images) == result.frames
+        np.testing.assert_array_equal(np.asarray(pc2), np.asarray(npy))
+        np.testing.assert_allclose(objs, pc2, atol=1e-4)  # OBJ text keeps 6 decimals
+        np.testing.assert_allclose(pc2, online_lossless(model, images), atol=1e-5)
+    assert not list((tmp_path / "out").glob("*.partial"))
+    # a second run finds the work done and leaves it alone
+    again = solve_inputs(model, [video], tmp_path / "out", batch_size=8, progress=False)
+    assert again[0].skipped
+
+
+def test_bad_inputs_name_the_file(model, tmp_path):
+    bad_video = tmp_path / "broken.mp4"
+    bad_video.write_bytes(b"\x00\x00\x00\x18ftypmp42 this is not a video")
+    with pytest.raises(BatchError, match="broken.mp4"):
+        solve_inputs(model, [bad_video], tmp_path / "out", batch_size=4, progress=False)
+    wrong_size = write_png_sequence(tmp_path / "small", face_like_frames(3, (100, 80)))
+    with pytest.raises(BatchError, match=r"small.*100x80.*--crop"):
+        solve_inputs(model, [wrong_size], tmp_path / "out", batch_size=4, progress=False)
+    with pytest.raises(BatchError, match="does not fit"):
+        solve_inputs(model, [wrong_size], tmp_path / "out", batch_size=4, progress=False, crop=(50, 0, 80, 60))
+    # with an explicit crop that fits, other footage works
+    result = solve_inputs(model, [wrong_size], tmp_path / "out", batch_size=4, progress=False, crop=(10, 10, 80, 60))
+    assert result[0].frames == 3 and read_pc2_header(tmp_path / "out" / "small.pc2")["sample_count"] == 3
+
+
+def test_batch_resumes_after_kill(tiny_model, model, tmp_path):
+    frames = face_like_frames(900, model.card.source_size, seed=3)
+    video = write_video(tmp_path / "long.mp4", frames)
+    out = tmp_path / "out"
+    command = [sys.executable, "-m", "solver_node.cli", "batch", "--model", str(tiny_model[0]), str(video),
+               "--out", str(out), "--batch", "4", "--formats", "pc2,npy", "--no-progress", "--threads", "1"]
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    process = subprocess.Popen(command, cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    partial = out / "long.pc2.partial"
+    sample_bytes = model.card.vertex_count * 12
+    deadline = time.monotonic() + 60
+    killed_at = 0
+    while time.monotonic() < deadline and process.poll() is None:
+        if partial.exists() and (partial.stat().st_size - 32) // sample_bytes >= 40:
+            process.send_signal(signal.SIGKILL)
+            killed_at = (partial.stat().st_size - 32) // sample_bytes
+            break
+        time.sleep(0.005)
+    process.wait(10)
+    assert killed_at, f"the batch finished before it could be killed: {process.stderr.read().decode()[-500:]}"
+    assert killed_at < 900 and partial.exists()
+    assert not (out / "long.pc2").exists() and not (out / "long.npy").exists()
+    completed = subprocess.run(command, cwd=REPO, env=env, capture_output=True, text=True, timeout=120)
+    assert completed.returncode == 0, completed.stderr
+    assert "long.mp4: 900 frames" in completed.stdout
+    assert "resuming after frame" in completed.stderr, completed.stderr[-1000:]
+    pc2 = read_pc2(out / "long.pc2")
+    assert len(pc2) == 900 and not partial.exists()
+    reference = solve_inputs(model, [video], tmp_path / "reference", batch_size=4, formats=["pc2"],
+                             progress=False)
+    assert reference[0].frames == 900
+    np.testing.assert_array_equal(np.asarray(pc2), np.asarray(read_pc2(tmp_path / "reference" / "long.pc2")))
+    np.testing.assert_array_equal(np.asarray(read_npy(out / "long.npy")), np.asarray(pc2))
