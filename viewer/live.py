@@ -66,6 +66,7 @@ class LiveView:
         self._shown_ns = collections.deque()
         self.frames_shown = 0
         self.last_picture: np.ndarray | None = None
+        self.window_picture: np.ndarray | None = None  # what a headless window showed last (tests)
 
     # --- camera controls (the window maps mouse and keys onto these) ---------------------------------
 

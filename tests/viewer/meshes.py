@@ -15,7 +15,7 @@ def face_mesh() -> tuple[np.ndarray, np.ndarray]:
     rest = np.c_[u.ravel() * 7.0, v.ravel() * 10.0, z.ravel() * 6.0].astype(np.float32)
     idx = np.arange(ROWS * COLS).reshape(ROWS, COLS)
     a, b, c, d = idx[:-1, :-1].ravel(), idx[:-1, 1:].ravel(), idx[1:, :-1].ravel(), idx[1:, 1:].ravel()
-    triangles = np.r_[np.c_[a, d, b], np.c_[a, c, d]].astype(np.int32)  # counter-clockwise seen from +Z
+    triangles = np.r_[np.c_[a, b, d], np.c_[a, d, c]].astype(np.int32)  # counter-clockwise seen from +Z
     return rest, triangles
 
 

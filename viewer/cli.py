@@ -1,0 +1,213 @@
+"""`viewer`: the live view of a solver's vertex stream (window or headless screenshot), and
+`viewer strip`: review pictures and turntable videos of a point cache.
+
+    viewer --connect tcp://127.0.0.1:5560 --control tcp://127.0.0.1:5561 --preview tcp://127.0.0.1:5551
+    viewer --connect ... --control ... --screenshot /tmp/live.png --frames 30      # headless (EGL)
+    viewer strip shot.pc2 --mesh mesh.obj --out strip.png --reference tracked.pc2 --turntable turn.mp4
+
+Every option can come from a TOML file (`--config viewer.toml`: top-level keys for the live view, a
+[strip] table for the strip command); flags given on the command line override it.
+This module only parses options and wires the parts together; it must never render or decode itself.
+"""
+
+import logging
+import sys
+import time
+import tomllib
+
+import click
+
+DEFAULT_CONNECT = "tcp://127.0.0.1:5560"
+DEFAULT_CONTROL = "tcp://127.0.0.1:5561"
+
+
+def _load_config(ctx: click.Context, _param, value):
+    if value is None:
+        return None
+    try:
+        with open(value, "rb") as fh:
+            data = tomllib.load(fh)
+    except OSError as error:
+        raise click.BadParameter(f"{value}: cannot read ({error.strerror})") from None
+    except tomllib.TOMLDecodeError as error:
+        raise click.BadParameter(f"{value}: not valid TOML ({error})") from None
+    # Click's default_map: top-level keys feed this group's options, a [strip] table the subcommand.
+    ctx.default_map = {k.replace("-", "_") if not isinstance(v, dict) else k: v for k, v in data.items()}
+    return value
+
+
+def _parse_size(_ctx, _param, value: str) -> tuple[int, int]:
+    try:
+        w, h = (int(p) for p in value.lower().split("x"))
+    except ValueError:
+        raise click.BadParameter(f"expected WIDTHxHEIGHT such as 640x480, got {value!r}") from None
+    if w < 16 or h < 16 or w > 8192 or h > 8192:
+        raise click.BadParameter(f"expected 16..8192 pixels per side, got {w}x{h}")
+    return w, h
+
+
+def _parse_angles(_ctx, _param, value: str) -> tuple[float, ...]:
+    try:
+        angles = tuple(float(p) for p in value.split(",") if p.strip())
+    except ValueError:
+        raise click.BadParameter(f"expected comma-separated degrees such as 0,45,90, got {value!r}") from None
+    if not angles:
+        raise click.BadParameter("expected at least one angle")
+    return angles
+
+
+config_option = click.option("--config", type=click.Path(dir_okay=False), callback=_load_config, is_eager=True,
+                             expose_value=False, help="TOML file with option values; flags override it.")
+
+
+@click.group(invoke_without_command=True, context_settings={"show_default": True, "max_content_width": 110})
+@config_option
+@click.option("--connect", default=DEFAULT_CONNECT, metavar="ENDPOINT", help="Solver vertex stream (PUB) to subscribe to.")
+@click.option("--control", default=DEFAULT_CONTROL, metavar="ENDPOINT", help="Solver control socket (REP) for describe.")
+@click.option("--preview", default=None, metavar="ENDPOINT", help="Capture preview stream (PUB), shown beside the mesh.")
+@click.option("--reference", type=click.Path(exists=True), default=None,
+              help="Tracked point cache (.pc2, .npy, OBJ dir): ground-truth overlay and error heat map.")
+@click.option("--reference-offset", type=int, default=0,
+              help="Reference frame = stream frame's source sequence number + this offset.")
+@click.option("--encoding", type=click.Choice(["auto", "f32", "f16", "pca"]), default="auto",
+              help="Vertex topic to subscribe to; auto picks from the solver's describe (f32 > f16 > pca).")
+@click.option("--size", default="640x480", callback=_parse_size, metavar="WxH", help="Mesh view size in pixels.")
+@click.option("--window", "window_backend", default="glfw",
+              type=click.Choice(["glfw", "pyglet", "headless"]), help="moderngl-window backend for the window.")
+@click.option("--screenshot", type=click.Path(dir_okay=False), default=None,
+              help="Headless (EGL): render --frames frames, save this PNG and exit.")
+@click.option("--frames", type=click.IntRange(min=1), default=30, help="Frames to receive before --screenshot.")
+@click.option("--timeout-s", type=click.FloatRange(min=0.1), default=10.0,
+              help="Give up a --screenshot after this long (the picture is still saved, exit code 1).")
+@click.option("--stale-ms", type=click.IntRange(min=10), default=1000,
+              help="Status turns stale after this long without frames or heartbeats.")
+@click.option("--describe-timeout-ms", type=click.IntRange(min=10), default=1000,
+              help="Re-send describe on a fresh socket after this long without an answer.")
+@click.option("--heat-max-mm", type=click.FloatRange(min=0.01), default=3.0, help="Error that maps to full red.")
+@click.option("--confidence-warn", type=float, default=1.0,
+              help="Warn when the frame's out-of-distribution score exceeds this (1.0 = calibrated level).")
+@click.option("--wireframe/--no-wireframe", default=False, help="Start with the wireframe on (key W toggles).")
+@click.option("--yaw", type=float, default=0.0, help="Initial camera yaw, degrees (drag to orbit).")
+@click.option("--pitch", type=float, default=0.0, help="Initial camera pitch, degrees.")
+@click.option("--log-level", type=click.Choice(["debug", "info", "warning", "error"]), default="info")
+@click.pass_context
+def main(ctx: click.Context, connect, control, preview, reference, reference_offset, encoding, size,
+         window_backend, screenshot, frames, timeout_s, stale_ms, describe_timeout_ms, heat_max_mm,
+         confidence_warn, wireframe, yaw, pitch, log_level):
+    """Live view of a solver's vertex stream, in a window or headless (--screenshot).
+
+    Keys in the window: W wireframe, G ground-truth overlay, H heat map, R reset view, Q quit;
+    drag to orbit, scroll to zoom.
+    """
+    logging.basicConfig(level=log_level.upper(), format="%(asctime)s %(name)s %(levelname)s: %(message)s")
+    if ctx.invoked_subcommand is not None:
+        return
+    from viewer.client import StreamClient
+    from viewer.live import Reference
+
+    ref = None
+    if reference:
+        from viewer.strip import read_cache
+
+        try:
+            ref = Reference(read_cache(reference), reference_offset)
+        except ValueError as error:
+            raise click.ClickException(str(error)) from None
+    client = StreamClient(connect, control, preview, encoding=encoding, stale_ms=stale_ms,
+                          describe_timeout_ms=describe_timeout_ms)
+    try:
+        if screenshot:
+            shown = run_screenshot(client, screenshot, size, frames, timeout_s, ref, heat_max_mm, confidence_warn,
+                                   wireframe, yaw, pitch)
+            click.echo(f"wrote {screenshot}: {shown} frames shown, status {client.status()}, counts {client.counts}")
+            if shown < frames:
+                raise click.ClickException(f"only {shown} of {frames} frames arrived within {timeout_s} s "
+                                           f"(status {client.status()}; {client.last_error or 'no error'})")
+            return
+        from viewer.window import run_window
+
+        try:
+            run_window(client, backend=window_backend, size=size, reference=ref, heat_max_mm=heat_max_mm,
+                       confidence_warn=confidence_warn)
+        except Exception as error:  # glfw/pyglet raise assorted types when no display exists
+            if window_backend == "headless":
+                raise
+            raise click.ClickException(f"cannot open a {window_backend} window ({type(error).__name__}: {error}); "
+                                       "without a display use --screenshot out.png") from None
+    finally:
+        client.close()
+
+
+def run_screenshot(client, path, size, frames, timeout_s, reference, heat_max_mm, confidence_warn, wireframe,
+                   yaw=0.0, pitch=0.0) -> int:
+    """Headless live view: tick until `frames` frames were shown or the timeout, then save the picture."""
+    from viewer.live import LiveView
+    from viewer.strip import write_png
+
+    live = LiveView(client, size[0], size[1], reference=reference, heat_max_mm=heat_max_mm,
+                    confidence_warn=confidence_warn)
+    live.toggles.wireframe = wireframe
+    oriented = False
+    try:
+        deadline = time.monotonic() + timeout_s
+        picture = live.tick(timeout_ms=10)
+        while live.frames_shown < frames and time.monotonic() < deadline:
+            picture = live.tick(timeout_ms=10)
+            if not oriented and live.view is not None:
+                live.orbit(yaw, pitch)
+                oriented = True
+        write_png(path, picture)
+        return live.frames_shown
+    finally:
+        live.release()
+
+
+@main.command("strip")
+@config_option
+@click.argument("cache", type=click.Path(exists=True))
+@click.option("--mesh", "mesh_path", type=click.Path(exists=True, dir_okay=False), required=True,
+              help="Template OBJ giving the triangles (and the animated-vertex mask for RMSE).")
+@click.option("--out", type=click.Path(dir_okay=False), default=None, help="PNG strip to write.")
+@click.option("--turntable", type=click.Path(dir_okay=False), default=None, help="MP4 turntable video to write.")
+@click.option("--reference", type=click.Path(exists=True), default=None,
+              help="Tracked cache of the same shot: reference row and error heat map.")
+@click.option("--frames", "frame_count", type=click.IntRange(min=1), default=6, help="Frames sampled for the strip.")
+@click.option("--views", default="0", callback=_parse_angles, metavar="DEG,...",
+              help="Camera yaw angles, one strip row each (e.g. 0,45,90 for a turntable strip).")
+@click.option("--size", default="320x400", callback=_parse_size, metavar="WxH", help="One tile's size in pixels.")
+@click.option("--fps", type=click.FloatRange(min=1), default=30.0, help="Turntable video frame rate.")
+@click.option("--turns", type=float, default=1.0, help="Camera revolutions over the turntable video.")
+@click.option("--heat-max-mm", type=click.FloatRange(min=0.01), default=3.0, help="Error that maps to full red.")
+@click.option("--wireframe/--no-wireframe", default=False, help="Draw the wireframe over the shading.")
+def strip_command(cache, mesh_path, out, turntable, reference, frame_count, views, size, fps, turns, heat_max_mm,
+                  wireframe):
+    """Render a point cache to a PNG strip and/or a turntable video (headless, EGL)."""
+    from trainer.actordir.mesh import read_obj
+    from viewer.render import MeshRenderer
+    from viewer.strip import read_cache, render_strip, sample_frames, write_png, write_turntable
+
+    if not out and not turntable:
+        raise click.UsageError("give --out strip.png and/or --turntable video.mp4")
+    try:
+        mesh = read_obj(mesh_path)
+        frames = read_cache(cache, mesh.vertex_count)
+        ref = None
+        if reference:
+            ref = read_cache(reference, mesh.vertex_count)
+            if len(ref) != len(frames):
+                raise ValueError(f"{reference}: {len(ref)} frames, but {cache} has {len(frames)}")
+    except ValueError as error:
+        raise click.ClickException(str(error)) from None
+    with MeshRenderer(mesh.triangles, size[0], size[1]) as renderer:
+        if out:
+            picture = render_strip(renderer, frames, sample_frames(len(frames), frame_count), views, ref, mesh.mask,
+                                   heat_max_mm, wireframe)
+            write_png(out, picture)
+            click.echo(f"wrote {out} ({picture.shape[1]}x{picture.shape[0]})")
+        if turntable:
+            written = write_turntable(turntable, renderer, frames, fps, turns, ref, mesh.mask, heat_max_mm, wireframe)
+            click.echo(f"wrote {turntable} ({written} frames at {fps:g} fps)")
+
+
+if __name__ == "__main__":
+    sys.exit(main())

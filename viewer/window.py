@@ -1,0 +1,125 @@
+"""The on-screen viewer: a moderngl-window window (glfw, pyglet, ... or "headless") around a LiveView.
+
+Deliberately thin: the window only maps input onto LiveView controls and shows LiveView's picture as
+one textured quad, so the "headless" moderngl-window backend runs the identical loop in tests.
+It must never decode, render meshes or draw HUD text itself.
+
+Keys: W wireframe, G ground-truth overlay, H heat map, R reset view, Q / Esc quit.
+Mouse: drag to orbit, scroll to zoom.
+"""
+
+import logging
+import time
+
+import moderngl
+import moderngl_window
+import numpy as np
+
+from viewer.client import StreamClient
+from viewer.live import LiveView, Reference
+
+log = logging.getLogger(__name__)
+ORBIT_DEG_PER_PX = 0.4
+ZOOM_PER_SCROLL = 1.1
+
+_QUAD_VS = """
+#version 330
+in vec2 in_pos;
+out vec2 uv;
+uniform vec2 scale;
+void main() { uv = vec2(in_pos.x * 0.5 + 0.5, 0.5 - in_pos.y * 0.5); gl_Position = vec4(in_pos * scale, 0.0, 1.0); }
+"""
+_QUAD_FS = """
+#version 330
+uniform sampler2D picture;
+in vec2 uv;
+out vec4 f_color;
+void main() { f_color = vec4(texture(picture, uv).rgb, 1.0); }
+"""
+
+
+class PictureBlitter:
+    """Shows an (H, W, 3) RGB numpy picture letterboxed in the current framebuffer."""
+
+    def __init__(self, ctx: moderngl.Context):
+        self.ctx = ctx
+        self.program = ctx.program(vertex_shader=_QUAD_VS, fragment_shader=_QUAD_FS)
+        quad = ctx.buffer(np.array([-1, -1, 1, -1, -1, 1, 1, 1], dtype="f4").tobytes())
+        self.vao = ctx.vertex_array(self.program, [(quad, "2f", "in_pos")])
+        self.texture: moderngl.Texture | None = None
+
+    def show(self, picture: np.ndarray, target: moderngl.Framebuffer) -> None:
+        h, w = picture.shape[:2]
+        if self.texture is None or self.texture.size != (w, h):
+            if self.texture is not None:
+                self.texture.release()
+            self.texture = self.ctx.texture((w, h), 3)
+            self.texture.filter = (moderngl.LINEAR, moderngl.LINEAR)
+        self.texture.write(np.ascontiguousarray(picture).tobytes(), alignment=1)
+        target.use()
+        tw, th = target.size
+        fit = min(tw / w, th / h)
+        self.program["scale"].value = (w * fit / tw, h * fit / th)
+        self.ctx.disable(moderngl.DEPTH_TEST)
+        target.clear(0.0, 0.0, 0.0, 1.0)
+        self.texture.use(0)
+        self.vao.render(moderngl.TRIANGLE_STRIP)
+
+
+def open_window(backend: str, size: tuple[int, int], title: str = "facecap viewer"):
+    """A moderngl-window window; "headless" gives the same object on an EGL context with no display."""
+    window_cls = moderngl_window.get_local_window_cls(backend)
+    kwargs = {"backend": "egl"} if backend == "headless" else {}
+    window = window_cls(title=title, size=size, gl_version=(3, 3), vsync=False, resizable=True, **kwargs)
+    moderngl_window.activate_context(window=window)
+    return window
+
+
+def run_window(client: StreamClient, *, backend: str = "glfw", size: tuple[int, int] = (640, 480),
+               reference: Reference | None = None, heat_max_mm: float = 3.0, confidence_warn: float = 1.0,
+               max_frames: int | None = None, timeout_s: float | None = None) -> LiveView:
+    """Run until the window closes (or max_frames mesh frames were shown / timeout_s passed, for tests)."""
+    mesh_w, mesh_h = size
+    window_w = mesh_w + (mesh_w * 3 // 4 + 2 if client.preview_endpoint else 0)
+    window = open_window(backend, (window_w, mesh_h))
+    live = LiveView(client, mesh_w, mesh_h, ctx=window.ctx, reference=reference, heat_max_mm=heat_max_mm,
+                    confidence_warn=confidence_warn)
+    blitter = PictureBlitter(window.ctx)
+    keys = window.keys
+
+    def on_key(key, action, modifiers):
+        if action != keys.ACTION_PRESS:
+            return
+        if key == keys.W:
+            live.toggles.wireframe = not live.toggles.wireframe
+        elif key == keys.G:
+            live.toggles.overlay = not live.toggles.overlay
+        elif key == keys.H:
+            live.toggles.heat = not live.toggles.heat
+        elif key == keys.R:
+            live.reset_view()
+        elif key in (keys.Q, keys.ESCAPE):
+            window.close()
+
+    window.key_event_func = on_key
+    window.mouse_drag_event_func = lambda x, y, dx, dy: live.orbit(-dx * ORBIT_DEG_PER_PX, dy * ORBIT_DEG_PER_PX)
+    window.mouse_scroll_event_func = lambda x_off, y_off: live.zoom(ZOOM_PER_SCROLL ** y_off)
+    started = time.monotonic()
+    try:
+        while not window.is_closing:
+            picture = live.tick(timeout_ms=5)
+            blitter.show(picture, window.fbo)
+            window.swap_buffers()
+            if max_frames is not None and live.frames_shown >= max_frames:
+                break
+            if timeout_s is not None and time.monotonic() - started > timeout_s:
+                break
+    finally:
+        live.window_picture = _read_fbo(window.fbo) if backend == "headless" else None
+        window.destroy()
+    return live
+
+
+def _read_fbo(fbo: moderngl.Framebuffer) -> np.ndarray:
+    w, h = fbo.size
+    return np.frombuffer(fbo.read(components=3, alignment=1), np.uint8).reshape(h, w, 3)[::-1].copy()
