@@ -16,8 +16,10 @@ WARN_RGB = (255, 170, 40)
 BAD_RGB = (255, 80, 70)
 GOOD_RGB = (120, 230, 120)
 STATUS_RGB = {"connected": GOOD_RGB, "stale": WARN_RGB, "restarted": BAD_RGB, "waiting": WARN_RGB}
-# Turbo runs blue -> red and stays bright at both ends, so small errors remain visible on a dark background.
+# Turbo runs blue -> red; its darkest ends (purple, dark red) are cut off because the shading darkens
+# colours further and they would vanish against the background.
 HEAT_COLORMAP = cv2.COLORMAP_TURBO
+HEAT_RANGE = (0.08, 0.92)
 PANEL_RGB = (24, 25, 28)
 
 
@@ -85,6 +87,7 @@ def heat_colors(error_mm: np.ndarray, max_mm: float) -> np.ndarray:
     if max_mm <= 0:
         raise ValueError(f"heat-map scale: expected a positive maximum in mm, got {max_mm}")
     level = np.clip(np.asarray(error_mm, dtype=np.float64) / max_mm, 0.0, 1.0)
+    level = HEAT_RANGE[0] + level * (HEAT_RANGE[1] - HEAT_RANGE[0])
     bgr = cv2.applyColorMap(np.round(level * 255).astype(np.uint8).reshape(-1, 1), HEAT_COLORMAP)
     return bgr.reshape(-1, 3)[:, ::-1].astype(np.float32) / 255.0
 

@@ -15,7 +15,15 @@ from tqdm import tqdm
 from trainer.actordir.atomic import atomic_write, commit, partial_path
 from trainer.actordir.mesh import read_obj_sequence
 from trainer.actordir.pointcache import read_npy, read_pc2
-from viewer.hud import TEXT_RGB, draw_color_scale, heat_colors, put_lines, side_by_side, vertex_error_mm
+from viewer.hud import (
+    PANEL_RGB,
+    TEXT_RGB,
+    draw_color_scale,
+    heat_colors,
+    put_lines,
+    side_by_side,
+    vertex_error_mm,
+)
 from viewer.render import MeshRenderer, OrbitView
 
 
@@ -80,7 +88,7 @@ def render_strip(renderer: MeshRenderer, frames: np.ndarray, indices: list[int],
     gap = np.zeros((2, rows[0].shape[1], 3), np.uint8)
     grid = np.concatenate([part for row in rows for part in (row, gap)][:-1], axis=0)
     if reference is not None:
-        grid = side_by_side(grid, draw_color_scale(np.zeros((grid.shape[0], 110, 3), np.uint8), heat_max_mm))
+        grid = side_by_side(grid, draw_color_scale(np.full((grid.shape[0], 110, 3), PANEL_RGB, np.uint8), heat_max_mm))
     return grid
 
 
