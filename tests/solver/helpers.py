@@ -2,6 +2,7 @@
 
 import time
 
+import cv2
 import numpy as np
 import zmq
 
@@ -66,3 +67,21 @@ def wait_until(predicate, timeout_s: float = 5.0, interval_s: float = 0.01) -> b
             return True
         time.sleep(interval_s)
     return predicate()
+
+
+def face_like_frames(count: int, size_wh, seed: int = 0) -> np.ndarray:
+    """(count, h, w, 3) BGR frames: a lit ellipse 'face' whose mouth opens and eyes move over time."""
+    w, h = size_wh
+    rng = np.random.default_rng(seed)
+    frames = np.empty((count, h, w, 3), np.uint8)
+    background = rng.integers(20, 60, (h, w, 3), dtype=np.uint8)
+    for t in range(count):
+        image = background.copy()
+        cv2.ellipse(image, (w // 2, h // 2), (w // 4, h // 3), 0, 0, 360, (150, 170, 200), -1)
+        open_px = int(4 + 10 * (0.5 + 0.5 * np.sin(t / 5)))
+        cv2.ellipse(image, (w // 2, int(h * 0.68)), (w // 10, open_px), 0, 0, 360, (40, 30, 90), -1)
+        gaze = int(3 * np.sin(t / 7))
+        for side in (-1, 1):
+            cv2.circle(image, (w // 2 + side * w // 9 + gaze, int(h * 0.42)), 5, (20, 20, 20), -1)
+        frames[t] = image
+    return frames

@@ -18,29 +18,11 @@ from protocol import encode
 from solver_node.batch import BatchError, solve_inputs
 from solver_node.model import SolverModel
 from solver_node.online import OnlineConfig, OnlineSolver
-from tests.solver.helpers import bound_socket, make_frame, receive, subscriber
+from tests.solver.helpers import bound_socket, face_like_frames, make_frame, receive, subscriber
 from trainer.actordir.mesh import read_obj_sequence
 from trainer.actordir.pointcache import read_npy, read_pc2, read_pc2_header
 
 REPO = Path(__file__).resolve().parents[2]
-
-
-def face_like_frames(count: int, size_wh, seed: int = 0) -> np.ndarray:
-    """(count, h, w, 3) BGR frames: a lit ellipse 'face' whose mouth opens and eyes move over time."""
-    w, h = size_wh
-    rng = np.random.default_rng(seed)
-    frames = np.empty((count, h, w, 3), np.uint8)
-    background = rng.integers(20, 60, (h, w, 3), dtype=np.uint8)
-    for t in range(count):
-        image = background.copy()
-        cv2.ellipse(image, (w // 2, h // 2), (w // 4, h // 3), 0, 0, 360, (150, 170, 200), -1)
-        open_px = int(4 + 10 * (0.5 + 0.5 * np.sin(t / 5)))
-        cv2.ellipse(image, (w // 2, int(h * 0.68)), (w // 10, open_px), 0, 0, 360, (40, 30, 90), -1)
-        gaze = int(3 * np.sin(t / 7))
-        for side in (-1, 1):
-            cv2.circle(image, (w // 2 + side * w // 9 + gaze, int(h * 0.42)), 5, (20, 20, 20), -1)
-        frames[t] = image
-    return frames
 
 
 def write_png_sequence(directory: Path, frames: np.ndarray) -> Path:

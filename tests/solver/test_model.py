@@ -1,0 +1,114 @@
+"""Model loading and checking: every wrong or missing part of model.onnx gives an error naming file and key."""
+
+import numpy as np
+import onnx
+import pytest
+
+from protocol.model_card import PREFIX
+from solver_node.model import ModelError, SessionTuning, SolverModel, physical_core_count, resolve_providers
+
+
+def edited_copy(source, target, changes: dict[str, str | None]):
+    """model.onnx with metadata keys replaced (value) or removed (None)."""
+    model = onnx.load(str(source))
+    meta = {p.key: p.value for p in model.metadata_props}
+    for key, value in changes.items():
+        if value is None:
+            meta.pop(key, None)
+        else:
+            meta[key] = value
+    del model.metadata_props[:]
+    for key, value in meta.items():
+        model.metadata_props.add(key=key, value=value)
+    onnx.save(model, str(target))
+    return target
+
+
+def test_loads_and_solves(tiny_model):
+    path, card = tiny_model
+    model = SolverModel(path, provider="cpu", expected_topology=card.topology_hash,
+                        expected_vertex_count=card.vertex_count)
+    assert model.provider == "CPUExecutionProvider" and model.quantization == "fp32"
+    images = np.random.default_rng(0).integers(0, 256, (3, *card.input_hw), dtype=np.uint8)
+    vertices, coeffs = model.solve(images)
+    assert vertices.shape == (3, card.vertex_count, 3) and coeffs.shape == (3, 160)
+    # the card's basis and mean are the output layer: coefficients decode to the same vertices
+    np.testing.assert_allclose(vertices.reshape(3, -1), card.mean + coeffs @ card.basis, atol=1e-4)
+    single, _ = model.solve(images[:1, None])
+    np.testing.assert_allclose(single[0], vertices[0], atol=1e-5)
+
+
+@pytest.mark.parametrize("key, value, message", [
+    ("topology_hash", "0123456789abcdef", "topology_hash"),
+    ("input_hw", "240,320", "input 'image'.*240, 320"),
+    ("vertex_count", "999", r"facecap.rest has shape \(432, 3\), expected \(999, 3\)"),
+    ("format_version", "7", "format version 7"),
+    ("crop", "1,2,3", "crop"),
+    ("basis", None, "basis' missing"),
+    ("format_version", None, "not a facecap model"),
+])
+def test_bad_metadata_is_named(tiny_model, tmp_path, key, value, message):
+    bad = edited_copy(tiny_model[0], tmp_path / "bad.onnx", {PREFIX + key: value})
+    with pytest.raises(ModelError, match=message) as caught:
+        SolverModel(bad, provider="cpu")
+    assert "bad.onnx" in str(caught.value)
+
+
+def test_expected_topology_and_vertex_count(tiny_model):
+    with pytest.raises(ModelError, match="different mesh"):
+        SolverModel(tiny_model[0], expected_topology="ffffffffffffffff")
+    with pytest.raises(ModelError, match="expected 5000"):
+        SolverModel(tiny_model[0], expected_vertex_count=5000)
+
+
+def test_not_a_model(tmp_path):
+    with pytest.raises(ModelError, match="no such model file"):
+        SolverModel(tmp_path / "missing.onnx")
+    junk = tmp_path / "junk.onnx"
+    junk.write_bytes(b"not protobuf at all")
+    with pytest.raises(ModelError, match="junk.onnx.*cannot load"):
+        SolverModel(junk)
+
+
+def test_int8_model_must_match_the_fp32_card(tiny_model, tmp_path):
+    from tests.solver.conftest import INPUT_HW, grid_mesh
+    from trainer.training.export import make_test_model
+
+    other = tmp_path / "other.onnx"
+    make_test_model(other, grid_mesh(10, 8), input_hw=INPUT_HW, seed=1)
+    with pytest.raises(ModelError, match="int8 model does not match"):
+        SolverModel(tiny_model[0], int8_path=other)
+
+
+def test_wrong_input_images_are_refused(tiny_model):
+    model = SolverModel(tiny_model[0])
+    with pytest.raises(ModelError, match="uint8"):
+        model.solve(np.zeros((1, *model.input_hw), np.float32))
+    with pytest.raises(ModelError, match=r"\(N, 60, 80\)"):
+        model.solve(np.zeros((1, 61, 80), np.uint8))
+
+
+def test_providers_and_tuning():
+    assert resolve_providers("cpu") == ["CPUExecutionProvider"]
+    assert resolve_providers("auto")[-1] == "CPUExecutionProvider"
+    import onnxruntime as ort
+
+    if "CUDAExecutionProvider" not in ort.get_available_providers():
+        with pytest.raises(ModelError, match="not available"):
+            resolve_providers("cuda")
+    with pytest.raises(ModelError, match="unknown execution provider"):
+        resolve_providers("npu")
+    options = SessionTuning().session_options()
+    assert options.intra_op_num_threads == physical_core_count() >= 1
+    assert options.inter_op_num_threads == 1
+    assert options.get_session_config_entry("session.intra_op.allow_spinning") == "1"
+    assert SessionTuning(spin=False).session_options().get_session_config_entry(
+        "session.intra_op.allow_spinning") == "0"
+
+
+def test_choose_batch_size_and_warm_up(tiny_model):
+    model = SolverModel(tiny_model[0])
+    model.warm_up([1, 4])
+    assert model.warmed_batches == {1, 4}
+    assert model.choose_batch_size((1, 4), seconds=0.05) in (1, 4)
+    assert model.frames_per_second(2, seconds=0.05) > 0
