@@ -192,3 +192,55 @@ def make_test_model(path, template_mesh, input_hw=(60, 80), seed=0, *, actor="te
                      confidence_threshold=calibrate_threshold(val_coeffs, coeff_mean, coeff_cov), regions=regions,
                      extra={"trained": "false"})
     return export_model(net, card, path)
+
+
+# Training frames used for the coefficient statistics: an even subsample is plenty for a 160-d covariance.
+COEFF_STATS_MAX_FRAMES = 4000
+
+
+def export_run(run_dir, actor_dir=None, out_path=None, log=print) -> ModelCard:
+    """model.onnx of a run folder from its checkpoint: card with RMSEs, coefficient statistics, threshold."""
+    from trainer.training.metrics import rmse_mm
+    from trainer.training.runs import RunError, load_checkpoint, read_options
+    from trainer.training.train import animated_indices, load_data, open_actor, predict
+
+    run_dir = Path(run_dir)
+    options, stored_actor_dir = read_options(run_dir)
+    actor_dir = actor_dir or stored_actor_dir
+    state = load_checkpoint(run_dir)
+    if state is None:
+        raise RunError(f"{run_dir}: no checkpoint.pt yet; train at least one epoch (`trainer fit`)")
+    from trainer.training.networks import build_network
+
+    net = build_network(state["network"])
+    net.load_state_dict(state["model"])
+    net.eval()
+    actor = open_actor(actor_dir)
+    train, val = load_data(actor, actor_dir, options)
+    train = train.subsample(COEFF_STATS_MAX_FRAMES)
+    device = torch.device("cpu")
+    animated = animated_indices(actor.template)
+    train_vertices, train_coeffs = predict(net, train.images, device, desc="export: training frames")
+    val_vertices, val_coeffs = predict(net, val.images, device, desc="export: validation frames")
+    coeff_mean, coeff_cov = coefficient_stats(train_coeffs)
+    template = actor.template
+    triangles = np.asarray(template.triangles, np.uint32)
+    topo = topology_hash(len(template.vertices), triangles)
+    mask = np.zeros(len(template.vertices), np.uint8)
+    mask[animated] = 1
+    card = ModelCard(
+        actor=actor.name, model_id=f"{actor.name}-{run_dir.name}-e{state['epoch'] + 1}",
+        crop=actor.crop.as_tuple(), source_size=tuple(actor.source_size), input_hw=tuple(net.input_hw),
+        vertex_count=len(template.vertices), topology_hash=topo, units="cm", triangles=triangles,
+        rest=np.asarray(template.vertices, np.float32), mask=mask, basis=np.zeros((net.coeff_count, 3), np.float32),
+        mean=np.zeros(3, np.float32), coeff_mean=coeff_mean, coeff_cov=coeff_cov,
+        confidence_threshold=calibrate_threshold(val_coeffs, coeff_mean, coeff_cov),
+        regions={k: np.asarray(v, np.uint32) for k, v in template.regions.items()},
+        train_rmse_mm=rmse_mm(train_vertices, train.vertices, animated),
+        val_rmse_mm=rmse_mm(val_vertices, val.vertices, animated),
+        extra={"preset": options.preset, "epochs": str(state["epoch"] + 1), "run": run_dir.name})
+    out_path = Path(out_path) if out_path else run_dir / "model.onnx"
+    written = export_model(net, card, out_path)
+    log(f"exported {out_path}: val RMSE {written.val_rmse_mm:.3f} mm, train RMSE {written.train_rmse_mm:.3f} mm, "
+        f"confidence threshold {written.confidence_threshold:.2f}")
+    return written

@@ -138,8 +138,11 @@ class ConvFaceNet(nn.Module):
     def forward(self, image: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         x = (image.float() - self.whitening_mean) / self.whitening_std
         x = self.features(x)
-        coeffs = self.fc(self.drop(torch.flatten(x, 1)))
-        vertices = self.output(coeffs).reshape(-1, self.vertex_count, 3)
+        coeffs = self.fc(self.drop(torch.flatten(x, 1))).float()
+        # The output layer stays in float32 under mixed precision: bfloat16 has 3 significant digits,
+        # i.e. ~0.5 mm on a 10 cm coordinate, more than the error the paper reaches.
+        with torch.autocast(device_type=coeffs.device.type, enabled=False):
+            vertices = self.output(coeffs).reshape(-1, self.vertex_count, 3)
         return vertices, coeffs
 
     def describe(self) -> dict:

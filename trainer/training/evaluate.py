@@ -1,0 +1,146 @@
+"""`trainer eval`: the exported model.onnx, run by onnxruntime as the solver runs it, on the validation shots.
+
+Figures (all in mm, over animated vertices; definitions in `metrics`): the network's RMSE beside two
+baselines on the same frames, the mean training face and the PCA-160 reconstruction of the ground truth
+(the floor of the output basis); RMSE per region; temporal jitter of prediction and ground truth. Writes
+eval.json, report.md and plots/{convergence,per_frame_rmse,worst_frames}.png into the run folder.
+
+Must never: augment, or evaluate a different network than the exported file.
+"""
+
+from pathlib import Path
+
+import numpy as np
+import onnxruntime as ort
+from tqdm import tqdm
+
+from protocol.model_card import ModelCard
+from trainer.training import metrics, plots
+from trainer.training.runs import RunError, read_metrics, read_options, write_json
+
+
+def run_onnx(model_path, images: np.ndarray, batch_size: int = 64, desc: str | None = "eval") -> tuple[np.ndarray, np.ndarray]:
+    """(vertices, coeffs) of a model.onnx for uint8 images (T, H, W)."""
+    session = ort.InferenceSession(str(model_path), providers=["CPUExecutionProvider"])
+    outs_v, outs_c = [], []
+    for start in tqdm(range(0, len(images), batch_size), desc=desc, unit="batch", leave=False,
+                      disable=desc is None, dynamic_ncols=True):
+        batch = np.ascontiguousarray(images[start:start + batch_size])[:, None]
+        v, c = session.run(["vertices", "coeffs"], {"image": batch})
+        outs_v.append(v)
+        outs_c.append(c)
+    return np.concatenate(outs_v), np.concatenate(outs_c)
+
+
+def model_card(model_path) -> ModelCard:
+    session = ort.InferenceSession(str(model_path), providers=["CPUExecutionProvider"])
+    return ModelCard.from_metadata(session.get_modelmeta().custom_metadata_map, str(model_path))
+
+
+def accuracy_figures(pred: np.ndarray, truth: np.ndarray, pca_mean: np.ndarray, pca_basis: np.ndarray,
+                     mask: np.ndarray, regions: dict, shot_slices: list[slice]) -> dict:
+    """All figures of `trainer eval` for predictions vs ground truth (T, V, 3) cm."""
+    animated = np.flatnonzero(np.asarray(mask, bool))
+    mean_face = np.broadcast_to(pca_mean.reshape(1, -1, 3), truth.shape)
+    floor = metrics.pca_reconstruction(truth, pca_mean, pca_basis)
+    jitter_pred = metrics.jitter_mm(pred, shot_slices, animated)
+    jitter_truth = metrics.jitter_mm(truth, shot_slices, animated)
+    return {
+        "frames": int(len(truth)), "animated_vertices": int(len(animated)),
+        "rmse_mm": metrics.rmse_mm(pred, truth, animated),
+        "mean_face_rmse_mm": metrics.rmse_mm(mean_face, truth, animated),
+        "pca_floor_rmse_mm": metrics.rmse_mm(floor, truth, animated),
+        "region_rmse_mm": metrics.region_rmse_mm(pred, truth, regions, mask),
+        "jitter_mm_per_frame2": {"prediction": jitter_pred, "ground_truth": jitter_truth,
+                                 "ratio": jitter_pred / jitter_truth if jitter_truth > 0 else float("nan")},
+    }
+
+
+def evaluate_run(run_dir, actor_dir=None, model: str = "model.onnx", worst: int = 3, log=print) -> dict:
+    from trainer.training.train import load_data, open_actor
+
+    run_dir = Path(run_dir)
+    model_path = run_dir / model if not Path(model).is_absolute() else Path(model)
+    if not model_path.is_file():
+        raise RunError(f"{model_path}: not found; run `trainer export {run_dir}` first")
+    options, stored_actor_dir = read_options(run_dir)
+    actor_dir = actor_dir or stored_actor_dir
+    card = model_card(model_path)
+    actor = open_actor(actor_dir)
+    _, val = load_data(actor, actor_dir, options)
+    pred, _ = run_onnx(model_path, val.images, desc="eval: validation frames")
+    pca_path = run_dir / "pca.npz"
+    if not pca_path.is_file():
+        raise RunError(f"{pca_path}: missing; it is written when training starts")
+    with np.load(pca_path) as pca:
+        pca_mean, pca_basis = pca["mean"], pca["basis"]
+    slices = [sl for _, sl in val.shot_slices()]
+    figures = accuracy_figures(pred, val.vertices, pca_mean, pca_basis, card.mask, card.regions, slices)
+    figures.update({"model": str(model_path), "quantization": card.quantization, "actor_dir": str(actor_dir),
+                    "rmse_definition": "sqrt(mean over frames and animated vertices of squared Euclidean "
+                                       "distance), mm (Laine et al. 2017)",
+                    "rmse_vs_mean_face": figures["rmse_mm"] / figures["mean_face_rmse_mm"]})
+
+    animated = np.flatnonzero(card.mask.astype(bool))
+    per_frame = metrics.per_frame_rmse_mm(pred, val.vertices, animated)
+    mean_face = np.broadcast_to(pca_mean.reshape(1, -1, 3), val.vertices.shape)
+    floor = metrics.pca_reconstruction(val.vertices, pca_mean, pca_basis)
+    plot_dir = run_dir / "plots"
+    paths = {"per_frame_rmse": plots.per_frame_error(
+        per_frame, val.shot_slices(), plot_dir / "per_frame_rmse.png",
+        {"mean face": metrics.per_frame_rmse_mm(mean_face, val.vertices, animated),
+         "PCA-160 floor": metrics.per_frame_rmse_mm(floor, val.vertices, animated)})}
+    records = read_metrics(run_dir)
+    if records:
+        paths["convergence"] = plots.convergence(records, plot_dir / "convergence.png")
+    worst_frames = np.argsort(per_frame)[::-1][:worst]
+    errors = metrics.per_vertex_error_mm(pred[worst_frames], val.vertices[worst_frames])
+    errors[:, ~card.mask.astype(bool)] = 0.0
+    labels = [f"{_frame_label(val, int(i))}: {per_frame[i]:.2f} mm" for i in worst_frames]
+    paths["worst_frames"] = plots.error_heat_maps(card.rest, _front_triangles(card.rest, card.triangles), errors,
+                                                  labels, plot_dir / "worst_frames.png")
+    figures["plots"] = {k: str(v) for k, v in paths.items()}
+    suffix = "" if model == "model.onnx" else "-" + Path(model).stem
+    write_json(run_dir / f"eval{suffix}.json", figures)
+    report = _report(run_dir, card, figures, records)
+    (run_dir / f"report{suffix}.partial.md").write_text(report)
+    (run_dir / f"report{suffix}.partial.md").replace(run_dir / f"report{suffix}.md")
+    log(f"eval {model_path.name}: val RMSE {figures['rmse_mm']:.3f} mm (mean face {figures['mean_face_rmse_mm']:.3f}, "
+        f"PCA floor {figures['pca_floor_rmse_mm']:.3f}) over {figures['frames']} frames; report {run_dir / 'report.md'}")
+    return figures
+
+
+def _frame_label(val, index: int) -> str:
+    for name, sl in val.shot_slices():
+        if sl.start <= index < sl.stop:
+            return f"{name} frame {index - sl.start}"
+    return f"frame {index}"
+
+
+def _front_triangles(rest: np.ndarray, triangles: np.ndarray) -> np.ndarray:
+    """Triangles facing the camera (+Z), so the back of a closed head does not paint over the face."""
+    tri = np.asarray(triangles, np.int64)
+    a, b, c = rest[tri[:, 0]], rest[tri[:, 1]], rest[tri[:, 2]]
+    facing = np.cross(b - a, c - a)[:, 2] > 0
+    return tri[facing] if facing.sum() > len(tri) // 4 else tri
+
+
+def _report(run_dir: Path, card: ModelCard, f: dict, records: list[dict]) -> str:
+    lines = [f"# {run_dir.name}", "", f"Model `{f['model']}` ({card.quantization}), actor `{card.actor}`, "
+             f"input {card.input_hw[0]}x{card.input_hw[1]}, {card.vertex_count} vertices "
+             f"({f['animated_vertices']} animated), {f['frames']} validation frames.", "",
+             f"RMSE: {f['rmse_definition']}.", "", "| figure | mm |", "|---|---|",
+             f"| network, validation | {f['rmse_mm']:.3f} |", f"| mean face baseline | {f['mean_face_rmse_mm']:.3f} |",
+             f"| PCA-160 floor | {f['pca_floor_rmse_mm']:.3f} |",
+             f"| network / mean face | {100 * f['rmse_vs_mean_face']:.1f}% |", ""]
+    lines += ["| region | RMSE mm |", "|---|---|", *[f"| {k} | {v:.3f} |" for k, v in f["region_rmse_mm"].items()], ""]
+    j = f["jitter_mm_per_frame2"]
+    lines += [f"Temporal jitter (RMS second difference, mm/frame^2): prediction {j['prediction']:.4f}, "
+              f"ground truth {j['ground_truth']:.4f}, ratio {j['ratio']:.2f}.", ""]
+    if records:
+        total_s = sum(r["seconds"] for r in records)
+        lines += [f"Training: {len(records)} epochs, {total_s / 60:.1f} min of steps, "
+                  f"{np.mean([r['frames_per_s'] for r in records]):.1f} training frames/s; final train loss "
+                  f"{records[-1]['train_loss_cm2']:.5f} cm^2, val loss {records[-1]['val_loss_cm2']:.5f} cm^2.", ""]
+    lines += [f"![{name}](plots/{Path(p).name})" for name, p in f["plots"].items()]
+    return "\n".join(lines) + "\n"

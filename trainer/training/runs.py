@@ -1,0 +1,110 @@
+"""Run folders `runs/NNNNN-<actor>-<preset>/`: options, log, metrics, atomic checkpoints.
+
+Layout: options.json (exact options + actor_dir), log.txt, metrics.jsonl (one line per epoch),
+checkpoint.pt (end of the last finished epoch), pca.npz (the PCA the output layer started from),
+model.onnx, report.md / eval.json and plots/. A checkpoint stores the network's own description and a
+format version so it still opens after the code moves on.
+
+Must never: write checkpoint.pt (or any file here) in place; a crash mid-write keeps the previous one.
+"""
+
+import io
+import json
+import re
+import time
+from pathlib import Path
+
+import torch
+from tqdm import tqdm
+
+from trainer.actordir.atomic import atomic_write
+from trainer.training.options import TrainOptions
+
+CHECKPOINT_FORMAT = 1
+CHECKPOINT = "checkpoint.pt"
+
+
+class RunError(RuntimeError):
+    """A run folder that cannot be used; the message names the folder and the missing piece."""
+
+
+def new_run_dir(runs_dir, actor: str, preset: str) -> Path:
+    runs_dir = Path(runs_dir)
+    runs_dir.mkdir(parents=True, exist_ok=True)
+    safe_actor = re.sub(r"[^A-Za-z0-9_.-]+", "_", actor) or "actor"
+    while True:
+        numbers = [int(m.group(1)) for p in runs_dir.iterdir() if (m := re.match(r"(\d{5})-", p.name))]
+        path = runs_dir / f"{max(numbers, default=-1) + 1:05d}-{safe_actor}-{preset}"
+        try:
+            path.mkdir()  # fails if a concurrent fit took the number: try the next one
+            return path
+        except FileExistsError:
+            continue
+
+
+def write_json(path, data) -> None:
+    with atomic_write(path, "w") as fh:
+        json.dump(data, fh, indent=2, sort_keys=True, default=float)
+        fh.write("\n")
+
+
+def write_options(run_dir: Path, options: TrainOptions, actor_dir) -> None:
+    write_json(run_dir / "options.json", {"options": json.loads(options.to_json()), "actor_dir": str(actor_dir)})
+
+
+def read_options(run_dir) -> tuple[TrainOptions, str]:
+    path = Path(run_dir) / "options.json"
+    if not path.is_file():
+        raise RunError(f"{run_dir}: no options.json; is this a run folder made by `trainer fit`?")
+    data = json.loads(path.read_text())
+    return TrainOptions.from_dict(data["options"], str(path)), data["actor_dir"]
+
+
+class RunLog:
+    """Lines to log.txt and (above the progress bars) to the console; per-epoch records to metrics.jsonl."""
+
+    def __init__(self, run_dir: Path, quiet: bool = False):
+        self.run_dir, self.quiet = Path(run_dir), quiet
+
+    def __call__(self, message: str) -> None:
+        line = f"{time.strftime('%Y-%m-%d %H:%M:%S')} {message}"
+        with open(self.run_dir / "log.txt", "a") as fh:
+            fh.write(line + "\n")
+        if not self.quiet:
+            tqdm.write(message)
+
+    def epoch(self, record: dict) -> None:
+        with open(self.run_dir / "metrics.jsonl", "a") as fh:
+            fh.write(json.dumps(record) + "\n")
+
+
+def read_metrics(run_dir) -> list[dict]:
+    path = Path(run_dir) / "metrics.jsonl"
+    if not path.is_file():
+        return []
+    records = [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+    # A resumed run repeats epochs after its checkpoint: the latest record of each epoch wins.
+    latest = {r["epoch"]: r for r in records}
+    return [latest[e] for e in sorted(latest)]
+
+
+def save_checkpoint(run_dir: Path, state: dict) -> Path:
+    path = Path(run_dir) / CHECKPOINT
+    buffer = io.BytesIO()
+    torch.save({"format": CHECKPOINT_FORMAT, **state}, buffer)
+    with atomic_write(path) as fh:
+        fh.write(buffer.getbuffer())
+    return path
+
+
+def load_checkpoint(run_dir, map_location="cpu") -> dict | None:
+    path = Path(run_dir) / CHECKPOINT
+    if not path.is_file():
+        return None
+    try:
+        state = torch.load(path, map_location=map_location, weights_only=False)
+    except Exception as error:
+        raise RunError(f"{path}: cannot read checkpoint ({type(error).__name__}: {error})") from None
+    if state.get("format") != CHECKPOINT_FORMAT:
+        raise RunError(f"{path}: checkpoint format {state.get('format')!r}, this release reads {CHECKPOINT_FORMAT}")
+    return state
