@@ -92,21 +92,39 @@ def project_to_pixels(vertices: np.ndarray, view: OrbitView, width: int, height:
     return np.c_[(ndc[:, 0] + 1) * 0.5 * width, (1 - ndc[:, 1]) * 0.5 * height]
 
 
+class VertexNormals:
+    """Area-weighted unit vertex normals for one topology, vectorised for per-frame use.
+
+    The corner -> vertex scatter is precomputed as a sort order, so each frame costs one gather and one
+    `np.add.reduceat` (several times faster than np.add.at or per-axis bincount on 5000 vertices).
+    """
+
+    def __init__(self, triangles: np.ndarray, vertex_count: int):
+        self.triangles = np.asarray(triangles, dtype=np.int64)
+        self.vertex_count = int(vertex_count)
+        corner_vertex = self.triangles.T.reshape(-1)  # corner k of face f sits at k * F + f
+        self._order = np.argsort(corner_vertex, kind="stable")
+        self._face_of_corner = self._order % len(self.triangles)
+        sorted_vertex = corner_vertex[self._order]
+        self._used, self._starts = np.unique(sorted_vertex, return_index=True)
+
+    def __call__(self, vertices: np.ndarray) -> np.ndarray:
+        v = np.asarray(vertices, dtype=np.float32)
+        t = self.triangles
+        a = v[t[:, 0]]
+        face = np.cross(v[t[:, 1]] - a, v[t[:, 2]] - a)  # length = 2 x area: the sum is area-weighted
+        normals = np.zeros((self.vertex_count, 3), np.float32)
+        normals[self._used] = np.add.reduceat(face[self._face_of_corner], self._starts, axis=0)
+        length = np.linalg.norm(normals, axis=1, keepdims=True)
+        lonely = length[:, 0] < 1e-12  # unused or degenerate: +Z rather than NaN
+        normals[lonely] = (0.0, 0.0, 1.0)
+        length[lonely] = 1.0
+        return normals / length
+
+
 def vertex_normals(vertices: np.ndarray, triangles: np.ndarray) -> np.ndarray:
-    """Area-weighted unit vertex normals (V, 3) f32; isolated vertices get +Z rather than NaN."""
-    v = np.asarray(vertices, dtype=np.float32)
-    a, b, c = v[triangles[:, 0]], v[triangles[:, 1]], v[triangles[:, 2]]
-    face = np.cross(b - a, c - a)  # length = 2 x area, so summing weights by area
-    normals = np.zeros_like(v)
-    for corner in range(3):  # bincount per axis is far faster than np.add.at for scatter-adds
-        idx = triangles[:, corner]
-        for axis in range(3):
-            normals[:, axis] += np.bincount(idx, weights=face[:, axis], minlength=len(v)).astype(np.float32)
-    length = np.linalg.norm(normals, axis=1, keepdims=True)
-    lonely = length[:, 0] < 1e-12
-    normals[lonely] = (0.0, 0.0, 1.0)
-    length[lonely] = 1.0
-    return normals / length
+    """Area-weighted unit vertex normals (V, 3) f32 (one-off use; MeshRenderer keeps a VertexNormals)."""
+    return VertexNormals(triangles, len(vertices))(vertices)
 
 
 def unique_edges(triangles: np.ndarray) -> np.ndarray:
@@ -184,6 +202,7 @@ class MeshRenderer:
             raise ValueError(f"picture size: expected positive width and height, got {width} x {height}")
         self.triangles = tris.astype(np.int64)
         self.vertex_count = int(tris.max()) + 1
+        self._normals = VertexNormals(self.triangles, self.vertex_count)
         self.width, self.height = int(width), int(height)
         self.ctx = ctx if ctx is not None else moderngl.create_standalone_context(backend="egl")
         self._owns_ctx = ctx is None
@@ -228,7 +247,7 @@ class MeshRenderer:
     def _upload(self, name: str, vertices: np.ndarray, colors: np.ndarray | None) -> None:
         pos, nrm, col, _, _ = self._meshes[name]
         pos.write(vertices.tobytes())
-        nrm.write(vertex_normals(vertices, self.triangles).tobytes())
+        nrm.write(self._normals(vertices).tobytes())
         if colors is not None:
             col.write(colors.tobytes())
 

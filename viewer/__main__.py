@@ -1,0 +1,5 @@
+"""`python -m viewer`: the same as the `viewer` console script."""
+
+from viewer.cli import main
+
+main()
