@@ -191,9 +191,9 @@ def _inspect(root: Path, decode: str, progress) -> tuple[Actor | None, list[Prob
         else:
             splits = {s.split for s in shots}
             if "val" not in splits:
-                report("shots/", "no validation shot: mark at least one held-out shot split = \"val\"", "no_val_shot", field_name="split")
+                report("shots/", "no usable validation shot: mark at least one held-out shot split = \"val\"", "no_val_shot", field_name="split")
             if "train" not in splits:
-                report("shots/", "no training shot: mark shots split = \"train\"", "no_train_shot", field_name="split")
+                report("shots/", "no usable training shot: mark shots split = \"train\"", "no_train_shot", field_name="split")
 
     if problems or template is None:
         return None, problems
@@ -414,7 +414,8 @@ def _check_frames(root, shot_dir, name, found, meta, decode, progress, report) -
                 source.read(0)
                 source.read(count - 1)
         except MediaError as exc:
-            report(_rel(root, exc.path), exc.problem, "truncated_video", shot=name, frame=exc.frame)
+            code = "truncated_video" if path.is_file() else "unreadable_frame"
+            report(_rel(root, exc.path), exc.problem, code, shot=name, frame=exc.frame)
             return None
     return count
 
