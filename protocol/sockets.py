@@ -1,0 +1,541 @@
+"""ZeroMQ sockets speaking the facecap protocol (PROTOCOL.md sections 2 and 8-10).
+
+- `Publisher` (PUB, binds): live streams. Never blocks the sender: a subscriber that cannot keep
+  up loses messages at its own queue, nobody else notices.
+- `Subscriber` (SUB, connects): `latest_only=True` for viewers (ZMQ_CONFLATE: only the newest
+  message is kept), `latest_only=False` for recorders (large receive queue). Counts decode
+  errors, version mismatches, sequence gaps and stream restarts; knows when the sender went quiet.
+- `Pusher` / `Puller` (PUSH/PULL): lossless offline transport; the sender waits instead of dropping.
+- `ControlServer` (REP) / `ControlClient` (REQ): describe, stats, ping. The server answers every
+  request, garbage included, with a reply or an ErrorReply; the client times out and reconnects.
+
+Every helper takes an optional `curve` (protocol.curve.CurveServer on the binding side,
+CurveClient on the connecting side). Endpoints may end in ":*" to bind an ephemeral port; the
+bound address is then in `.endpoint`. Nothing here may block forever or let a bad message
+escape as anything but a counted error.
+
+Zero-copy: `encode()` returns a fresh immutable bytes object per message and the helpers hand
+that object to pyzmq, so a producer may overwrite its numpy arrays right after `send()`. (Sending
+a numpy buffer itself with copy=False is what corrupts queued frames; see tests/protocol.)
+"""
+
+import secrets
+import threading
+import time
+from collections.abc import Callable, Iterable
+from dataclasses import dataclass, field
+
+import zmq
+
+from protocol.curve import CurveClient, CurveServer
+from protocol.errors import ProtocolError
+from protocol.messages import (
+    DescribeReply,
+    ErrorReply,
+    Header,
+    Heartbeat,
+    Message,
+    Pong,
+    Request,
+    StatsReply,
+    decode,
+    encode,
+    topic_of,
+    topic_prefix,
+)
+
+FRAMES_ENDPOINT = "tcp://127.0.0.1:5550"
+PREVIEW_ENDPOINT = "tcp://127.0.0.1:5551"
+LOSSLESS_FRAMES_ENDPOINT = "tcp://127.0.0.1:5552"
+VERTS_ENDPOINT = "tcp://127.0.0.1:5560"
+CONTROL_ENDPOINT = "tcp://127.0.0.1:5561"
+
+# PUB send queue per subscriber, in messages. 256 f32 vertex frames (V=5000) are ~15 MB and ~2 s
+# at 120 fps: enough for a recorder to ride out a disk hiccup, small enough that a stalled client
+# costs bounded memory; past it that subscriber (only) loses messages.
+PUBLISH_HWM = 256
+# Lossless SUB receive queue: a recorder drains it from a thread that does nothing else.
+LOSSLESS_RCVHWM = 4096
+# PUSH/PULL queue: the sender blocks when it is full, so this only smooths bursts.
+PUSH_HWM = 64
+HEARTBEAT_INTERVAL_S = 1.0  # a sender with nothing to send emits a heartbeat this often
+STALE_AFTER_S = 3.0  # a receiver that heard nothing (not even a heartbeat) for this long is stale
+
+
+def new_stream_id() -> int:
+    """A random u64 for Header.stream, drawn once per node start."""
+    return secrets.randbits(64)
+
+
+def make_header(stream: int, seq: int) -> Header:
+    return Header(stream=stream, seq=seq, t_capture_ns=time.monotonic_ns(), t_wall_ns=time.time_ns())
+
+
+def _socket(kind: int, endpoint: str, bind: bool, curve, context, options: dict,
+            subscribe: list[bytes] = ()) -> tuple[zmq.Socket, str]:
+    context = context or zmq.Context.instance()
+    sock = context.socket(kind)
+    try:
+        sock.linger = 0  # closing never waits for unsent messages (a dead peer must not hang shutdown)
+        for option, value in options.items():
+            sock.setsockopt(option, value)
+        for prefix in subscribe:
+            sock.setsockopt(zmq.SUBSCRIBE, prefix)
+        if curve is not None:
+            curve.apply(sock)
+        if bind:
+            sock.bind(endpoint)
+            endpoint = sock.getsockopt_string(zmq.LAST_ENDPOINT)
+        else:
+            sock.connect(endpoint)
+    except Exception:
+        if isinstance(curve, CurveServer):
+            curve.release(sock)
+        sock.close(0)
+        raise
+    return sock, endpoint
+
+
+class _Closing:
+    _socks: list[zmq.Socket]
+    _curve: CurveServer | CurveClient | None
+
+    @property
+    def _sock(self) -> zmq.Socket:
+        return self._socks[0]
+
+    @_sock.setter
+    def _sock(self, sock: zmq.Socket) -> None:
+        self._socks = [sock]
+
+    def close(self) -> None:
+        for sock in self._socks:
+            if not sock.closed:
+                sock.close(0)
+                if self._curve is not None:
+                    self._curve.release(sock)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+
+# --- stream bookkeeping ---------------------------------------------------------------------------
+
+
+@dataclass
+class StreamStats:
+    received: int = 0  # data messages decoded and delivered
+    heartbeats: int = 0
+    decode_errors: int = 0  # malformed messages (not counting version mismatches)
+    version_mismatches: int = 0  # messages of an unsupported major version
+    sequence_gaps: int = 0  # messages known to be missing (in latest-only mode, includes conflated ones)
+    gap_events: int = 0
+    restarts: int = 0  # a topic's stream id changed: the sender restarted
+    regressions: int = 0  # seq not above the last one on the same stream (duplicate or replay)
+    last_error: str = ""
+
+
+@dataclass
+class StreamTracker:
+    """Sequence, restart and liveness bookkeeping per topic for one receiving socket."""
+
+    stale_after_s: float = STALE_AFTER_S
+    stats: StreamStats = field(default_factory=StreamStats)
+    last: dict[str, tuple[int, int]] = field(default_factory=dict)  # topic -> (stream, seq)
+    last_message_s: float | None = None
+    last_data_s: float | None = None
+    last_heartbeat: Heartbeat | None = None
+
+    def error(self, error: ProtocolError) -> None:
+        if error.field == "hdr.ver":
+            self.stats.version_mismatches += 1
+        else:
+            self.stats.decode_errors += 1
+        self.stats.last_error = str(error)
+
+    def observe(self, message: Message, now_s: float) -> None:
+        self.last_message_s = now_s
+        header = message.header
+        if isinstance(message, Heartbeat):
+            self.stats.heartbeats += 1
+            self.last_heartbeat = message
+            # The heartbeat repeats the sender's last data seq: data lost just before a pause shows here.
+            for topic, (stream, seq) in self.last.items():
+                if stream == header.stream and header.seq > seq:
+                    self._gap(header.seq - seq)
+                    self.last[topic] = (stream, header.seq)
+            return
+        self.last_data_s = now_s
+        self.stats.received += 1
+        topic = topic_of(message)
+        previous = self.last.get(topic)
+        self.last[topic] = (header.stream, header.seq)
+        if previous is None:
+            return
+        stream, seq = previous
+        if stream != header.stream:
+            self.stats.restarts += 1
+        elif header.seq > seq + 1:
+            self._gap(header.seq - seq - 1)
+        elif header.seq <= seq:
+            self.stats.regressions += 1
+
+    def _gap(self, missing: int) -> None:
+        self.stats.sequence_gaps += missing
+        self.stats.gap_events += 1
+
+    def stale(self, now_s: float) -> bool:
+        """Nothing at all (not even a heartbeat) for stale_after_s: the sender is gone or the link is down."""
+        return self.last_message_s is None or now_s - self.last_message_s > self.stale_after_s
+
+    def idle(self, now_s: float) -> bool:
+        """The sender is alive (heartbeats) but has sent no data for stale_after_s."""
+        return not self.stale(now_s) and (self.last_data_s is None or now_s - self.last_data_s > self.stale_after_s)
+
+
+class _Receiving(_Closing):
+    tracker: StreamTracker
+    _deliver_heartbeats: bool
+
+    def _recv_decoded(self, timeout_ms: int | None) -> tuple[Message, bytes, int] | None:
+        """Next message to deliver with its raw bytes and receive time (monotonic ns), or None at the timeout."""
+        deadline = None if timeout_ms is None else time.monotonic() + timeout_ms / 1000
+        poller = zmq.Poller()
+        for sock in self._socks:
+            poller.register(sock, zmq.POLLIN)
+        while True:
+            wait_ms = None if deadline is None else max(0, round((deadline - time.monotonic()) * 1000))
+            ready = dict(poller.poll(wait_ms))
+            if not ready:
+                return None
+            # Rotate the starting socket so one busy topic cannot starve the others.
+            self._turn = (getattr(self, "_turn", 0) + 1) % len(self._socks)
+            for sock in self._socks[self._turn:] + self._socks[:self._turn]:
+                if sock not in ready:
+                    continue
+                data = sock.recv()
+                t_recv_ns = time.monotonic_ns()
+                try:
+                    message = decode(data)
+                except ProtocolError as error:
+                    self.tracker.error(error)
+                    continue
+                self.tracker.observe(message, t_recv_ns / 1e9)
+                if self._deliver_heartbeats or not isinstance(message, Heartbeat):
+                    return message, data, t_recv_ns
+            if deadline is not None and time.monotonic() >= deadline:
+                return None
+
+    def recv(self, timeout_ms: int | None = 100) -> Message | None:
+        """Next valid message, or None if none came within timeout_ms (None: wait forever)."""
+        got = self._recv_decoded(timeout_ms)
+        return None if got is None else got[0]
+
+    def recv_with_bytes(self, timeout_ms: int | None = 100) -> tuple[Message, bytes, int] | None:
+        """(message, its exact bytes, receive monotonic ns): for recorders that store what arrived."""
+        return self._recv_decoded(timeout_ms)
+
+    @property
+    def stats(self) -> StreamStats:
+        return self.tracker.stats
+
+    @property
+    def stale(self) -> bool:
+        return self.tracker.stale(time.monotonic())
+
+    @property
+    def idle(self) -> bool:
+        return self.tracker.idle(time.monotonic())
+
+
+# --- live streams ---------------------------------------------------------------------------------
+
+
+class Publisher(_Closing):
+    """PUB socket for a live stream. `send` never blocks: past PUBLISH_HWM queued messages for a
+    subscriber, ZeroMQ drops that subscriber's messages (silently; receivers see the seq gap)."""
+
+    def __init__(self, endpoint: str = VERTS_ENDPOINT, bind: bool = True, curve: CurveServer | None = None,
+                 sndhwm: int = PUBLISH_HWM, context: zmq.Context | None = None, stream: int | None = None):
+        self._curve = curve
+        self._sock, self.endpoint = _socket(zmq.PUB, endpoint, bind, curve, context, {zmq.SNDHWM: sndhwm})
+        self.stream = new_stream_id() if stream is None else stream  # used by heartbeats before any data
+        self.sent = 0
+        self.last_data_header: Header | None = None
+        self._last_send_s = time.monotonic()
+
+    def send(self, message: Message) -> int:
+        """Encode and publish; returns the byte count. Heartbeats go through `heartbeat()` normally."""
+        size = self.send_bytes(encode(message))
+        if not isinstance(message, Heartbeat):
+            self.last_data_header = message.header
+        return size
+
+    def send_bytes(self, data: bytes) -> int:
+        """Publish an already-encoded message (a replayed recording): it must be one whole valid message."""
+        try:
+            self._sock.send(data, zmq.NOBLOCK, copy=False)
+        except zmq.Again:  # only with XPUB_NODROP, which we never set; keep the never-block promise anyway
+            return 0
+        self.sent += 1
+        self._last_send_s = time.monotonic()
+        return len(data)
+
+    def heartbeat(self, node: str, state: str) -> int:
+        """Send a Heartbeat whose seq repeats the last data seq (0 before any data), so it is never a gap."""
+        last = self.last_data_header
+        header = make_header(self.stream if last is None else last.stream, 0 if last is None else last.seq)
+        if last is not None:
+            header.timecode = last.timecode
+        return self.send(Heartbeat(header, node, state))
+
+    def heartbeat_if_idle(self, node: str, state: str, interval_s: float = HEARTBEAT_INTERVAL_S) -> bool:
+        """Call from the sender's loop: emits a heartbeat when nothing went out for interval_s."""
+        if time.monotonic() - self._last_send_s < interval_s:
+            return False
+        self.heartbeat(node, state)
+        return True
+
+
+class Subscriber(_Receiving):
+    """SUB socket(s). `topics`: topic strings to receive (None: all). Heartbeats are always subscribed
+    and tracked, but only returned by recv() if "heartbeat" is in `topics` (or topics is None).
+
+    latest_only=True keeps only the newest message of each topic (ZMQ_CONFLATE), which a viewer
+    wants. libzmq's CONFLATE conflates the outgoing subscriptions too, so a conflating socket with
+    two subscriptions may end up with neither (measured with libzmq 4.3.5; see the tests): hence one
+    conflating socket per topic, plus a small plain socket for heartbeats. With topics=None one
+    conflating socket takes everything (a heartbeat then replaces data only while the sender is idle).
+    latest_only=False: one socket keeping up to `rcvhwm` messages (LOSSLESS_RCVHWM by default), for
+    a recorder; lossless only while the reader keeps up and the publisher's queue (PUBLISH_HWM) holds.
+    """
+
+    def __init__(self, endpoint: str = VERTS_ENDPOINT, topics: Iterable[str] | None = None, latest_only: bool = True,
+                 curve: CurveClient | None = None, bind: bool = False, rcvhwm: int | None = None,
+                 context: zmq.Context | None = None, stale_after_s: float = STALE_AFTER_S):
+        if bind and latest_only and topics is not None and len(set(topics)) > 1:
+            raise ValueError("a binding latest-only Subscriber takes one topic (one socket per topic cannot share "
+                             "one bound endpoint)")
+        self._curve = curve
+        self.topics = None if topics is None else sorted(set(topics))
+        self.latest_only = latest_only
+        self._deliver_heartbeats = self.topics is None or Heartbeat.TOPIC in self.topics
+        self.tracker = StreamTracker(stale_after_s)
+        if self.topics is None:
+            groups = [[b""]]
+        elif latest_only:
+            data = [t for t in self.topics if t != Heartbeat.TOPIC]
+            groups = [[topic_prefix(t)] for t in data] + [[topic_prefix(Heartbeat.TOPIC)]]
+        else:
+            groups = [[topic_prefix(t) for t in sorted(set(self.topics) | {Heartbeat.TOPIC})]]
+        self._socks = []
+        try:
+            for prefixes in groups:
+                conflate = latest_only and prefixes != [topic_prefix(Heartbeat.TOPIC)]
+                options = {zmq.CONFLATE: 1} if conflate else {zmq.RCVHWM: rcvhwm or LOSSLESS_RCVHWM}
+                sock, self.endpoint = _socket(zmq.SUB, endpoint, bind, curve, context, options, prefixes)
+                self._socks.append(sock)
+        except Exception:
+            self.close()
+            raise
+
+
+# --- lossless offline transport -------------------------------------------------------------------
+
+
+class SendTimeout(TimeoutError):
+    """A lossless send could not be queued in time: no receiver, or it stopped reading."""
+
+
+class Pusher(_Closing):
+    """PUSH socket (binds by default): every message reaches a puller or send() waits for one."""
+
+    def __init__(self, endpoint: str = LOSSLESS_FRAMES_ENDPOINT, bind: bool = True, curve: CurveServer | None = None,
+                 sndhwm: int = PUSH_HWM, context: zmq.Context | None = None):
+        self._curve = curve
+        self._sock, self.endpoint = _socket(zmq.PUSH, endpoint, bind, curve, context, {zmq.SNDHWM: sndhwm})
+        self.sent = 0
+
+    def send(self, message: Message, timeout_ms: int | None = 10_000) -> int:
+        """Queue one message, waiting up to timeout_ms (None: forever) for room; raises SendTimeout."""
+        data = encode(message)
+        if not self._sock.poll(timeout_ms, zmq.POLLOUT):
+            raise SendTimeout(f"{self.endpoint}: no puller took a message for {timeout_ms} ms "
+                              f"(is the receiving node running and connected?)")
+        self._sock.send(data, copy=False)
+        self.sent += 1
+        return len(data)
+
+
+class Puller(_Receiving):
+    """PULL socket (connects by default) with the same bookkeeping as Subscriber."""
+
+    def __init__(self, endpoint: str = LOSSLESS_FRAMES_ENDPOINT, bind: bool = False, curve: CurveClient | None = None,
+                 rcvhwm: int = PUSH_HWM, context: zmq.Context | None = None, stale_after_s: float = STALE_AFTER_S,
+                 deliver_heartbeats: bool = False):
+        self._curve = curve
+        self._sock, self.endpoint = _socket(zmq.PULL, endpoint, bind, curve, context, {zmq.RCVHWM: rcvhwm})
+        self._deliver_heartbeats = deliver_heartbeats
+        self.tracker = StreamTracker(stale_after_s)
+
+
+# --- control --------------------------------------------------------------------------------------
+
+
+@dataclass
+class ControlCounters:
+    requests: int = 0
+    bad_requests: int = 0  # undecodable, not a Request, or unknown kind: answered with ErrorReply
+    handler_errors: int = 0  # the handler raised: answered with ErrorReply "internal"
+    last_error: str = ""
+
+
+class ControlServer(_Closing):
+    """REP socket. `handler(request) -> reply message` answers describe/stats/ping requests; a
+    handler returning None means "not supported here" (ErrorReply unknown-request). Every request
+    gets exactly one reply, so a bad client can never wedge the REP state machine.
+    Use it from one thread: call poll() in your loop, or serve()/start() to run it in a thread.
+    """
+
+    def __init__(self, handler: Callable[[Request], Message | None], endpoint: str = CONTROL_ENDPOINT,
+                 bind: bool = True, curve: CurveServer | None = None, context: zmq.Context | None = None,
+                 stream: int | None = None, node: str = "solver"):
+        self._curve = curve
+        self._sock, self.endpoint = _socket(zmq.REP, endpoint, bind, curve, context, {})
+        self.handler = handler
+        self.stream = new_stream_id() if stream is None else stream
+        self.node = node
+        self.counters = ControlCounters()
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    def header(self) -> Header:
+        """A reply header: this server's stream id and its request count as seq."""
+        return make_header(self.stream, self.counters.requests)
+
+    def poll(self, timeout_ms: int = 100) -> bool:
+        """Answer at most one request; returns whether one came."""
+        if not self._sock.poll(timeout_ms, zmq.POLLIN):
+            return False
+        parts = self._sock.recv_multipart()
+        self.counters.requests += 1
+        self._sock.send(encode(self._answer(parts)))
+        return True
+
+    def _answer(self, parts: list[bytes]) -> Message:
+        if len(parts) != 1:
+            return self._bad("bad-request", f"expected a single-part message, got {len(parts)} parts")
+        try:
+            request = decode(parts[0])
+        except ProtocolError as error:
+            if error.field == "hdr.ver":
+                return self._bad("unsupported-version", str(error))
+            if error.field == "topic":
+                return self._bad("unknown-request", str(error))
+            return self._bad("bad-request", str(error))
+        if not isinstance(request, Request):
+            return self._bad("bad-request", f"topic {topic_of(request)!r} is not a request (req.describe|stats|ping)")
+        try:
+            reply = self.handler(request)
+        except Exception as error:  # a handler bug must cost one request, not the control socket
+            self.counters.handler_errors += 1
+            self.counters.last_error = f"{type(error).__name__}: {error}"
+            return ErrorReply(self.header(), "internal", f"{request.kind} failed: {type(error).__name__}: {error}")
+        if reply is None:
+            if request.kind == "ping":
+                return Pong(self.header(), self.node)
+            return self._bad("unknown-request", f"{request.kind!r} is not supported by this {self.node}")
+        return reply
+
+    def _bad(self, code: str, message: str) -> ErrorReply:
+        self.counters.bad_requests += 1
+        self.counters.last_error = message
+        return ErrorReply(self.header(), code, message)
+
+    def serve(self, poll_ms: int = 100) -> None:
+        """Answer requests until stop() (from any thread); the socket is used only by this thread."""
+        while not self._stop.is_set():
+            self.poll(poll_ms)
+
+    def start(self) -> "ControlServer":
+        self._thread = threading.Thread(target=self.serve, name=f"control {self.endpoint}", daemon=True)
+        self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join()
+            self._thread = None
+
+    def close(self) -> None:
+        self.stop()
+        super().close()
+
+
+class ControlTimeout(TimeoutError):
+    """The control server did not answer within the timeout, after every retry."""
+
+
+class RemoteError(RuntimeError):
+    """The control server answered with an ErrorReply."""
+
+    def __init__(self, reply: ErrorReply):
+        self.reply = reply
+        super().__init__(f"{reply.code}: {reply.message}")
+
+
+class ControlClient(_Closing):
+    """REQ socket with a timeout. A REQ socket that sent and never got a reply is stuck (it refuses
+    to send again), so on a timeout the client closes it, opens a fresh one and retries."""
+
+    def __init__(self, endpoint: str = CONTROL_ENDPOINT, timeout_ms: int = 1000, retries: int = 2,
+                 curve: CurveClient | None = None, context: zmq.Context | None = None):
+        self.target = endpoint
+        self.timeout_ms = timeout_ms
+        self.retries = retries
+        self._curve = curve
+        self._context = context
+        self.stream = new_stream_id()
+        self.seq = 0
+        self.reconnects = 0
+        self._sock, self.endpoint = _socket(zmq.REQ, endpoint, False, curve, context, {})
+
+    def request(self, kind: str) -> Message:
+        """Send req.<kind> and return the decoded reply (ErrorReply included); raises ControlTimeout."""
+        data = encode(Request(make_header(self.stream, self.seq), kind))
+        self.seq += 1
+        for attempt in range(self.retries + 1):
+            if attempt:
+                self._reconnect()
+            self._sock.send(data)
+            if self._sock.poll(self.timeout_ms, zmq.POLLIN):
+                return decode(self._sock.recv())
+        self._reconnect()  # leave a usable socket behind for the next call
+        raise ControlTimeout(f"{self.target}: no reply to req.{kind} within {self.timeout_ms} ms after "
+                             f"{self.retries + 1} tries (is the node running? right endpoint and CURVE keys?)")
+
+    def _reconnect(self) -> None:
+        self._sock.close(0)
+        self._sock, self.endpoint = _socket(zmq.REQ, self.target, False, self._curve, self._context, {})
+        self.reconnects += 1
+
+    def _expect(self, kind: str, reply_type):
+        reply = self.request(kind)
+        if isinstance(reply, ErrorReply):
+            raise RemoteError(reply)
+        if not isinstance(reply, reply_type):
+            raise ProtocolError("topic", f"expected a {reply_type.TOPIC!r} reply to req.{kind}, got {topic_of(reply)!r}")
+        return reply
+
+    def describe(self) -> DescribeReply:
+        return self._expect("describe", DescribeReply)
+
+    def stats(self) -> StatsReply:
+        return self._expect("stats", StatsReply)
+
+    def ping(self) -> Pong:
+        return self._expect("ping", Pong)
