@@ -14,7 +14,7 @@ from dataclasses import dataclass, field
 from capture_node.crop import CropChoice, check_against_source, resolve_crop
 from capture_node.preprocess import preprocess
 from capture_node.publish import LivePublisher, LosslessPusher, PreviewPublisher
-from capture_node.sources import ReconnectingSource, SourceEvent, open_source
+from capture_node.sources import ReconnectingSource, Source, SourceEvent, open_source
 from capture_node.take import TakeError, TakeWriter
 from capture_node.timing import FrameStamper, TimecodeSettings
 from protocol import Frame, Heartbeat
@@ -34,7 +34,7 @@ class CaptureError(RuntimeError):
 
 @dataclass
 class CaptureConfig:
-    source: str
+    source: "str | Source"  # a --source spec, or a Source built by the caller
     realtime: bool = True
     fps: float | None = None  # override a source's rate (image sequences carry none)
     crop: str | None = None
@@ -107,7 +107,9 @@ class CaptureNode:
     def run(self) -> CaptureCounts:
         cfg, counts = self.config, self.counts
         live = preview = pusher = None
-        source = ReconnectingSource(open_source(cfg.source, realtime=cfg.realtime, fps=cfg.fps),
+        built = open_source(cfg.source, realtime=cfg.realtime, fps=cfg.fps) if isinstance(cfg.source, str) \
+            else cfg.source
+        source = ReconnectingSource(built,
                                     on_event=self._source_event, backoff_s=cfg.backoff_s,
                                     max_failures=cfg.max_source_failures)
         t_start = time.monotonic()

@@ -243,9 +243,12 @@ class SynthShotSource(FileSource):
     kind = "synth"
 
     def __init__(self, actor_dir, shot: str | None = None, realtime: bool = True):
-        from trainer.actordir import load_actor
+        from trainer.actordir import ActorDirError, load_actor
 
-        actor = load_actor(actor_dir)
+        try:
+            actor = load_actor(actor_dir)
+        except ActorDirError as error:
+            raise SourceConfigError(str(error)) from None
         shots = {s.name: s for s in actor.shots}
         if shot is None:
             chosen = (actor.val_shots or actor.shots)[0]
@@ -387,14 +390,20 @@ class OakReplaySource(_DaiQueueSource):
         probe = open_frames(self.path)  # ReplayVideo reports size/fps only once running
         try:
             self._size, file_fps = tuple(probe.size), float(probe.fps or 30.0)
+            self._frame_count = int(probe.frame_count)
         finally:
             probe.close()
+        if self._frame_count <= 0:
+            raise SourceError(f"{self.path}: the container declares no frames")
         self._fps = float(self.fps_override or file_fps)
         pipeline = dai.Pipeline(createImplicitDevice=False)
         replay = pipeline.create(dai.node.ReplayVideo)
         replay.setReplayVideoFile(self.path)
         replay.setOutFrameType(dai.ImgFrame.Type.BGR888i)
-        replay.setLoop(False)
+        # Looping, and ending after the file's frame count ourselves: when a non-looping replay reaches
+        # the end it stops the pipeline, and the frames still waiting in the output queue are discarded
+        # with it (measured here: 8 of 60 lost with a slow reader).
+        replay.setLoop(True)
         # ReplayVideo paces itself; "as fast as possible" is a rate it can never reach, and the
         # blocking queue then throttles it to the reader's speed without dropping a frame.
         replay.setFps(self._fps if self.realtime else 10_000.0)
@@ -415,12 +424,16 @@ class OakReplaySource(_DaiQueueSource):
             message = self._next_message(timeout_s=0.5)
             if message is None:
                 if not self._pipeline.isRunning():
-                    self._ended = True  # end of file: the replay node stopped the pipeline
+                    raise SourceError(f"{self.spec}: the replay pipeline stopped (unreadable video?)")
                 continue
-            if message.getSequenceNum() < self._skip:
+            index = int(message.getSequenceNum())
+            if index >= self._frame_count:
+                self._ended = True  # the loop came round: every frame of the file was delivered
+                return None
+            if index < self._skip:
                 continue
             frame = self._take(message)
-            frame.index = int(message.getSequenceNum())
+            frame.index = index
             if self._size != (frame.image.shape[1], frame.image.shape[0]):
                 raise SourceError(f"{self.spec}: frame {frame.index} is {frame.image.shape[1]}x"
                                   f"{frame.image.shape[0]}, expected {self._size[0]}x{self._size[1]}")
