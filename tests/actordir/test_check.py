@@ -113,6 +113,13 @@ def test_shot_toml_problems_and_no_val(actor_dir):
     assert "expected one of rom, facs, pangram, in_character" in kind.message
 
 
+def test_declared_frame_count_disagrees(actor_dir):
+    _edit(actor_dir / "shots/scene_01/shot.toml", "frame_count = 8", "frame_count = 9")
+    [p] = check_actor(actor_dir)
+    assert (p.code, p.file, p.field) == ("frame_count_mismatch", "shots/scene_01/shot.toml", "frame_count")
+    assert "says 9 frames but shots/scene_01/video.mkv holds 8" in p.message
+
+
 def test_duplicate_shot_names(actor_dir):
     _edit(actor_dir / "shots/scene_01/shot.toml", "kind =", 'name = "Facs_01"\nkind =')
     [p] = check_actor(actor_dir)

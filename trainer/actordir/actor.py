@@ -324,7 +324,7 @@ def _check_shot(root, shot_dir: Path, meta, vertex_count, decode, progress, repo
     dir_name = shot_dir.name
     toml_rel = _rel(root, shot_dir / "shot.toml")
     name = dir_name
-    kind = split = None
+    kind = split = declared_count = None
     notes = ""
     bad = False
     try:
@@ -349,6 +349,10 @@ def _check_shot(root, shot_dir: Path, meta, vertex_count, decode, progress, repo
             report(toml_rel, f"unknown split {split!r}; expected one of {', '.join(SPLITS)}", "unknown_split", shot=name, field_name="split")
             bad = True
         notes = data.get("notes", "") if isinstance(data.get("notes", ""), str) else ""
+        declared_count = data.get("frame_count")
+        if declared_count is not None and (isinstance(declared_count, bool) or not isinstance(declared_count, int) or declared_count < 1):
+            report(toml_rel, f"expected a positive frame count, got {declared_count!r}", "bad_field", shot=name, field_name="frame_count")
+            declared_count, bad = None, True
 
     frames_found = _find_one(shot_dir, VIDEO_NAMES, FRAMES_DIR)
     vertex_found = _find_one(shot_dir, VERTEX_NAMES, MESHES_DIR)
@@ -363,6 +367,15 @@ def _check_shot(root, shot_dir: Path, meta, vertex_count, decode, progress, repo
             "frame_count_mismatch",
             shot=name,
             frame=min(frame_count, vert_count),
+        )
+        bad = True
+    if declared_count is not None and frame_count is not None and frame_count != declared_count:
+        report(
+            toml_rel,
+            f"shot.toml says {declared_count} frames but {_rel(root, frames_found[0])} holds {frame_count}; the export is incomplete",
+            "frame_count_mismatch",
+            shot=name,
+            field_name="frame_count",
         )
         bad = True
     if bad:
