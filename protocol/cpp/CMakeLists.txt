@@ -1,0 +1,48 @@
+# facecap C++ engine client: header-only library, the facecap_subscribe example and the ctest suite.
+#   cmake -S protocol/cpp -B build/cpp && cmake --build build/cpp && ctest --test-dir build/cpp
+cmake_minimum_required(VERSION 3.16)
+project(facecap_client VERSION 1.0 LANGUAGES CXX)
+
+set(CMAKE_CXX_STANDARD 17)
+set(CMAKE_CXX_STANDARD_REQUIRED ON)
+set(CMAKE_CXX_EXTENSIONS OFF)
+if(NOT CMAKE_BUILD_TYPE AND NOT CMAKE_CONFIGURATION_TYPES)
+  set(CMAKE_BUILD_TYPE Release CACHE STRING "Build type" FORCE)
+endif()
+
+find_package(PkgConfig REQUIRED)
+pkg_check_modules(ZMQ REQUIRED IMPORTED_TARGET libzmq)
+# msgpack-c ships a CMake package that insists on Boost; the client defines MSGPACK_NO_BOOST and
+# needs only the headers, so find those directly.
+find_path(MSGPACK_INCLUDE_DIR msgpack.hpp)
+if(NOT MSGPACK_INCLUDE_DIR)
+  message(FATAL_ERROR "msgpack.hpp not found: install the msgpack-c C++ headers (Debian: apt-get install libmsgpack-cxx-dev)")
+endif()
+
+add_library(facecap_client INTERFACE)
+add_library(facecap::client ALIAS facecap_client)
+target_include_directories(facecap_client INTERFACE ${CMAKE_CURRENT_SOURCE_DIR}/include)
+target_include_directories(facecap_client SYSTEM INTERFACE ${MSGPACK_INCLUDE_DIR})
+target_compile_definitions(facecap_client INTERFACE MSGPACK_NO_BOOST)
+target_link_libraries(facecap_client INTERFACE PkgConfig::ZMQ)
+
+set(FACECAP_WARNINGS -Wall -Wextra -Wpedantic -Wshadow -Wconversion -Wno-sign-conversion)
+
+add_executable(facecap_subscribe examples/facecap_subscribe.cpp)
+target_link_libraries(facecap_subscribe PRIVATE facecap_client)
+target_compile_options(facecap_subscribe PRIVATE ${FACECAP_WARNINGS})
+
+# One test binary (one translation unit: compile time matters on a shared 2-core machine); each
+# ctest entry runs one of its suites. The golden vectors are read from the source tree.
+set(FACECAP_VECTORS_DIR "${CMAKE_CURRENT_SOURCE_DIR}/../vectors" CACHE PATH "protocol/vectors directory")
+add_executable(facecap_tests tests/test_codec.cpp)
+target_link_libraries(facecap_tests PRIVATE facecap_client)
+target_compile_options(facecap_tests PRIVATE ${FACECAP_WARNINGS})
+target_compile_definitions(facecap_tests PRIVATE FACECAP_VECTORS_DIR="${FACECAP_VECTORS_DIR}")
+
+enable_testing()
+foreach(suite vectors requests prefix half pca tracker fuzz curve_files control_timeout)
+  add_test(NAME ${suite} COMMAND facecap_tests ${suite})
+  set_tests_properties(${suite} PROPERTIES TIMEOUT 60)
+endforeach()
+add_test(NAME subscribe_help COMMAND facecap_subscribe --help)

@@ -1,0 +1,254 @@
+// facecap_subscribe: the reference engine client as a command-line program.
+//
+// Describes the solver (control socket), subscribes to one vertex encoding, decodes every frame to
+// float vertices and prints the frame rate, same-host latency, drops/restarts and the first vertex.
+// With --dump it writes each frame's vertices to a file (what tests/cpp compares bit for bit).
+// It must never hang: every wait has a timeout, Ctrl-C stops it cleanly.
+#include <algorithm>
+#include <atomic>
+#include <csignal>
+#include <cstdio>
+#include <cstdlib>
+#include <fstream>
+#include <iostream>
+#include <string>
+#include <vector>
+
+#include "facecap/client.hpp"
+
+namespace {
+
+std::atomic<bool> g_stop{false};
+extern "C" void on_signal(int) { g_stop = true; }
+
+struct Args {
+  std::string connect = facecap::kVertsEndpoint;
+  std::string control = facecap::kControlEndpoint;
+  std::string encoding = "f32";
+  long frames = 0;
+  int timeout_ms = 5000;
+  int control_timeout_ms = 1000;
+  bool lossless = false;
+  bool quiet = false;
+  std::string dump;
+  std::string curve_secret;
+  std::string curve_server;
+};
+
+void usage(std::ostream& out) {
+  out << "Usage: facecap_subscribe [options]\n"
+         "Receive a facecap vertex stream, print fps, latency, drops and the first vertex.\n\n"
+         "  --connect ENDPOINT      vertex stream to subscribe to [default: tcp://127.0.0.1:5560]\n"
+         "  --control ENDPOINT      solver control socket for describe; '' to skip (not with pca)\n"
+         "                          [default: tcp://127.0.0.1:5561]\n"
+         "  --encoding f32|f16|pca  vertex encoding (topic verts/<encoding>) [default: f32]\n"
+         "  --frames N              stop after N vertex frames; 0 = until Ctrl-C [default: 0]\n"
+         "  --timeout-ms MS         give up when nothing arrives for MS [default: 5000]\n"
+         "  --control-timeout-ms MS per describe try (3 tries) [default: 1000]\n"
+         "  --lossless              queue every frame (recorder) instead of keeping only the newest\n"
+         "  --dump PATH             write each frame: u64 seq, u32 float count, float32 x y z ... (LE)\n"
+         "  --curve-secret FILE     our CURVE key pair (NAME.key_secret, ZeroMQ certificate format)\n"
+         "  --curve-server FILE     the server's CURVE public key (NAME.key)\n"
+         "  --quiet                 no per-second status lines\n"
+         "  --help                  this text\n";
+}
+
+bool parse(int argc, char** argv, Args& a) {
+  for (int i = 1; i < argc; ++i) {
+    const std::string k = argv[i];
+    auto value = [&]() -> std::string {
+      if (i + 1 >= argc) throw std::runtime_error(k + " needs a value");
+      return argv[++i];
+    };
+    if (k == "--help" || k == "-h") { usage(std::cout); std::exit(0); }
+    else if (k == "--connect") a.connect = value();
+    else if (k == "--control") a.control = value();
+    else if (k == "--encoding") a.encoding = value();
+    else if (k == "--frames") a.frames = std::stol(value());
+    else if (k == "--timeout-ms") a.timeout_ms = std::stoi(value());
+    else if (k == "--control-timeout-ms") a.control_timeout_ms = std::stoi(value());
+    else if (k == "--lossless") a.lossless = true;
+    else if (k == "--quiet") a.quiet = true;
+    else if (k == "--dump") a.dump = value();
+    else if (k == "--curve-secret") a.curve_secret = value();
+    else if (k == "--curve-server") a.curve_server = value();
+    else throw std::runtime_error("unknown option " + k + " (see --help)");
+  }
+  if (!facecap::parse_encoding(a.encoding)) throw std::runtime_error("--encoding must be f32, f16 or pca, got " + a.encoding);
+  if (a.curve_secret.empty() != a.curve_server.empty()) throw std::runtime_error("--curve-secret and --curve-server go together");
+  if (a.encoding == "pca" && a.control.empty()) throw std::runtime_error("--encoding pca needs --control (basis and mean)");
+  return true;
+}
+
+double percentile_ms(std::vector<std::int64_t> ns, double q) {
+  if (ns.empty()) return 0.0;
+  const auto at = static_cast<std::size_t>(q * static_cast<double>(ns.size() - 1));
+  std::nth_element(ns.begin(), ns.begin() + static_cast<std::ptrdiff_t>(at), ns.end());
+  return static_cast<double>(ns[at]) / 1e6;
+}
+
+template <class T>
+void put_le(std::ofstream& out, T v) {
+  unsigned char b[sizeof(T)];
+  for (std::size_t i = 0; i < sizeof(T); ++i) b[i] = static_cast<unsigned char>((static_cast<std::uint64_t>(v) >> (8 * i)) & 0xff);
+  out.write(reinterpret_cast<const char*>(b), sizeof b);
+}
+
+// One frame record of the --dump file; floats go out little-endian whatever the host.
+void dump_frame(std::ofstream& out, std::uint64_t seq, const std::vector<float>& v) {
+  put_le<std::uint64_t>(out, seq);
+  put_le<std::uint32_t>(out, static_cast<std::uint32_t>(v.size()));
+  for (float f : v) {
+    std::uint32_t bits;
+    std::memcpy(&bits, &f, 4);
+    put_le<std::uint32_t>(out, bits);
+  }
+}
+
+int run(const Args& a) {
+  facecap::Context ctx;
+  std::optional<facecap::CurveClientKeys> curve;
+  if (!a.curve_secret.empty()) curve = facecap::CurveClientKeys::from_files(a.curve_secret, a.curve_server);
+
+  std::optional<facecap::ControlClient> control;
+  std::optional<facecap::PcaBasis> pca;
+  std::string described_topology;
+  auto describe = [&]() {
+    facecap::DescribeReply d = control->describe();
+    described_topology = d.topology_hash;
+    pca = facecap::PcaBasis::from_describe(d);
+    std::cout << "describe: model " << d.model_id << ", topology " << d.topology_hash << ", " << d.vertex_count()
+              << " vertices, " << d.triangles.shape.at(0) << " triangles, " << pca->components << " pca components, units "
+              << d.units << std::endl;
+  };
+  if (!a.control.empty()) {
+    facecap::ControlOptions copts;
+    copts.endpoint = a.control;
+    copts.timeout_ms = a.control_timeout_ms;
+    copts.curve = curve;
+    control.emplace(ctx, copts);
+    try {
+      describe();
+    } catch (const facecap::ControlTimeout& e) {
+      if (a.encoding == "pca") throw;
+      std::cerr << "warning: " << e.what() << "; continuing without describe" << std::endl;
+    }
+  }
+
+  facecap::SubscriberOptions sopts;
+  sopts.endpoint = a.connect;
+  sopts.topics = {"verts/" + a.encoding};
+  sopts.latest_only = !a.lossless;
+  sopts.curve = curve;
+  facecap::Subscriber sub(ctx, sopts);
+  std::cout << "subscribed to verts/" << a.encoding << " at " << a.connect << (a.lossless ? " (lossless)" : " (latest only)")
+            << std::endl;
+
+  std::ofstream dump;
+  const std::string dump_tmp = a.dump + ".partial";
+  if (!a.dump.empty()) {
+    dump.open(dump_tmp, std::ios::binary | std::ios::trunc);
+    if (!dump) throw std::runtime_error(dump_tmp + ": cannot open for writing");
+  }
+
+  std::vector<float> vertices;
+  std::vector<std::int64_t> capture_lat, publish_lat, all_capture, all_publish;
+  long frames = 0, window_frames = 0;
+  const std::int64_t t_start = facecap::monotonic_ns();
+  std::int64_t t_window = t_start, t_first = 0, t_last = 0;
+  std::int64_t last_arrival = t_start;
+  auto status = [&](const char* label, double fps, const std::vector<std::int64_t>& cap, const std::vector<std::int64_t>& pub) {
+    const auto& s = sub.stats();
+    std::printf("%s fps %.1f | latency capture->client p50 %.2f ms p99 %.2f ms, publish->client p50 %.2f ms p99 %.2f ms"
+                " | drops %llu restarts %llu decode errors %llu version mismatches %llu\n",
+                label, fps, percentile_ms(cap, 0.5), percentile_ms(cap, 0.99), percentile_ms(pub, 0.5), percentile_ms(pub, 0.99),
+                static_cast<unsigned long long>(s.sequence_gaps), static_cast<unsigned long long>(s.restarts),
+                static_cast<unsigned long long>(s.decode_errors), static_cast<unsigned long long>(s.version_mismatches));
+    std::fflush(stdout);
+  };
+
+  while (!g_stop && (a.frames == 0 || frames < a.frames)) {
+    auto got = sub.recv_timed(100);
+    const std::int64_t now = facecap::monotonic_ns();
+    if (!got) {
+      if (now - last_arrival > std::int64_t{a.timeout_ms} * 1000000) {
+        std::cerr << "error: no vertex frame for " << a.timeout_ms << " ms on " << a.connect
+                  << (sub.stats().last_error.empty() ? "" : " (last error: " + sub.stats().last_error + ")") << std::endl;
+        break;
+      }
+      continue;
+    }
+    last_arrival = now;
+    auto* frame = std::get_if<facecap::VertexFrame>(&got->message);
+    if (frame == nullptr) continue;
+    // A restarted solver may have loaded another model: its basis must be fetched again.
+    if (control && (got->event == facecap::StreamEvent::restart ||
+                    (!described_topology.empty() && frame->topology_hash != described_topology))) {
+      std::cout << "stream restarted or topology changed: describing again" << std::endl;
+      describe();
+    }
+    if (!described_topology.empty() && frame->topology_hash != described_topology) {
+      std::cerr << "warning: frame topology " << frame->topology_hash << " differs from described " << described_topology
+                << "; skipped" << std::endl;
+      continue;
+    }
+    facecap::decode_vertices(*frame, vertices, pca ? &*pca : nullptr);
+    if (frames == 0) {
+      t_first = got->t_recv_ns;
+      std::printf("first frame: seq %llu, stream %016llx, %zu vertices, first vertex (%.6f, %.6f, %.6f) cm\n",
+                  static_cast<unsigned long long>(frame->header.seq), static_cast<unsigned long long>(frame->header.stream),
+                  vertices.size() / 3, vertices.size() >= 3 ? vertices[0] : 0.0f, vertices.size() >= 3 ? vertices[1] : 0.0f,
+                  vertices.size() >= 3 ? vertices[2] : 0.0f);
+      std::fflush(stdout);
+    }
+    t_last = got->t_recv_ns;
+    // Monotonic clocks are comparable only on one host; across hosts these numbers are meaningless.
+    capture_lat.push_back(got->t_recv_ns - frame->header.t_capture_ns);
+    publish_lat.push_back(got->t_recv_ns - frame->t_publish_ns);
+    all_capture.push_back(capture_lat.back());
+    all_publish.push_back(publish_lat.back());
+    if (dump.is_open()) dump_frame(dump, frame->header.seq, vertices);
+    ++frames;
+    ++window_frames;
+    if (!a.quiet && now - t_window >= 1000000000) {
+      status("status:", static_cast<double>(window_frames) * 1e9 / static_cast<double>(now - t_window), capture_lat, publish_lat);
+      capture_lat.clear();
+      publish_lat.clear();
+      window_frames = 0;
+      t_window = now;
+    }
+  }
+
+  if (dump.is_open()) {
+    dump.close();
+    if (!dump) throw std::runtime_error(dump_tmp + ": write failed");
+    if (std::rename(dump_tmp.c_str(), a.dump.c_str()) != 0) throw std::runtime_error(a.dump + ": cannot rename from " + dump_tmp);
+  }
+  const double span_s = frames > 1 ? static_cast<double>(t_last - t_first) / 1e9 : 0.0;
+  const double fps = span_s > 0 ? static_cast<double>(frames - 1) / span_s : 0.0;
+  std::printf("summary: %ld frames, ", frames);
+  status("", fps, all_capture, all_publish);
+  if (a.frames > 0 && frames < a.frames) return 1;
+  return 0;
+}
+
+}  // namespace
+
+int main(int argc, char** argv) {
+  std::signal(SIGINT, on_signal);
+  std::signal(SIGTERM, on_signal);
+  Args args;
+  try {
+    parse(argc, argv, args);
+  } catch (const std::exception& e) {
+    std::cerr << "facecap_subscribe: " << e.what() << std::endl;
+    usage(std::cerr);
+    return 2;
+  }
+  try {
+    return run(args);
+  } catch (const std::exception& e) {
+    std::cerr << "facecap_subscribe: " << e.what() << std::endl;
+    return 1;
+  }
+}
