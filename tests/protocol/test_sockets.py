@@ -108,15 +108,19 @@ def test_slow_subscriber_never_blocks_publisher():
         # blocking publisher would stall here forever.
         sender.join(timeout=30)
         assert done.is_set(), "publisher blocked on a subscriber that does not read"
+        # The fast one may have lost some of the burst too (PUB drops past SNDHWM for anyone), but a
+        # frame sent at a calm pace afterwards must reach it: nothing is wedged behind the slow one.
+        big.header.seq = 3000
         latest = None
         deadline = time.monotonic() + 5
-        while (latest is None or latest.header.seq != 2999) and time.monotonic() < deadline:
+        while (latest is None or latest.header.seq != 3000) and time.monotonic() < deadline:
+            pub.send(big)
             latest = fast.recv(timeout_ms=100) or latest
-        assert latest is not None and latest.header.seq == 2999
+        assert latest is not None and latest.header.seq == 3000
         received = 0
         while slow.recv(timeout_ms=200) is not None:
             received += 1
-        assert received < 3000 and slow.stats.sequence_gaps > 0  # the slow one lost frames, nobody waited
+        assert received < 3001 and slow.stats.sequence_gaps > 0  # the slow one lost frames, nobody waited
 
 
 def test_conflating_subscriber_sees_only_the_newest():
