@@ -1,6 +1,6 @@
 """Online mode: receive frames, solve the newest one, publish vertex frames, answer the control socket.
 
-Three threads, each owning its ZeroMQ socket (sockets are not thread-safe):
+Three threads, each owning its protocol.sockets helper (ZeroMQ sockets are not thread-safe):
 - receive: drains the frame socket, decodes and checks each message, and drops it into a one-slot
   "latest" holder (a newer frame replaces an unsolved one, which is counted as skipped), or, in
   lossless mode, into a bounded FIFO that is solved completely and in order;
@@ -12,7 +12,6 @@ This module must never queue stale work in latest mode, and never let one bad me
 
 import logging
 import queue
-import secrets
 import threading
 import time
 from dataclasses import dataclass, field
@@ -20,20 +19,9 @@ from dataclasses import dataclass, field
 import numpy as np
 import zmq
 
-from protocol import (
-    DescribeReply,
-    ErrorReply,
-    Frame,
-    Header,
-    Heartbeat,
-    Pong,
-    ProtocolError,
-    Request,
-    StatsReply,
-    decode,
-    encode,
-)
-from protocol.messages import topic_prefix
+from protocol import DescribeReply, Frame, Header, Pong, Request, StatsReply
+from protocol.curve import CurveClient, CurveServer
+from protocol.sockets import ControlServer, Publisher, Puller, Subscriber, new_stream_id
 from solver_node.confidence import ConfidenceScorer
 from solver_node.frames import vertex_frames
 from solver_node.model import SolverModel
@@ -57,6 +45,10 @@ class OnlineConfig:
     heartbeat_s: float = 1.0
     max_batch: int = 1  # lossless mode: solve up to this many queued frames in one run
     lossless_queue: int = 64  # frames held before the receiver pushes back on the socket
+    # CURVE: the server config secures the sockets we bind (vertex stream, control); the client config
+    # the frame socket when we connect to the capture node (a server config when --frames-bind).
+    server_curve: CurveServer | None = None
+    frames_curve: CurveClient | CurveServer | None = None
 
 
 class LatestSlot:
@@ -93,7 +85,7 @@ class OnlineSolver:
         self.config = config
         self.scorer = ConfidenceScorer.from_card(self.card)
         self.stats = NodeStats()
-        self.stream_id = secrets.randbits(64)
+        self.stream_id = new_stream_id()
         self.seq = 0
         self.endpoints: dict[str, str] = {}
         self._context = context or zmq.Context.instance()
@@ -101,43 +93,37 @@ class OnlineSolver:
         self._threads: list[threading.Thread] = []
         self._slot = LatestSlot()
         self._fifo: queue.Queue = queue.Queue(maxsize=max(1, config.lossless_queue))
-        self._last_source: dict[str, int] = {}
         self._expected_hw = tuple(self.card.input_hw)
-        self._describe_body = None
         self._errors_logged: dict[str, int] = {}
+        self._frames = self._publisher = self._control = None
 
     # --- lifecycle ---------------------------------------------------------------------------------
 
     def start(self) -> "OnlineSolver":
         cfg = self.config
-        batches = {1} | ({cfg.max_batch} if cfg.lossless else set())
-        self.model.warm_up(sorted(batches))
-        self._frames_sock = self._context.socket(zmq.SUB if cfg.frames_pattern == "sub" else zmq.PULL)
-        if cfg.frames_pattern == "sub":
-            self._frames_sock.setsockopt(zmq.SUBSCRIBE, topic_prefix(Frame.TOPIC))
-            # Latest mode: a short kernel-side queue, so a starved receiver loses old frames (counted as
-            # sequence gaps) instead of handing the solver stale ones. Lossless: never drop.
-            self._frames_sock.setsockopt(zmq.RCVHWM, 0 if cfg.lossless else 4)
-        self._frames_sock.setsockopt(zmq.LINGER, 0)
-        self._pub_sock = self._context.socket(zmq.PUB)
-        self._pub_sock.setsockopt(zmq.LINGER, 1000)
-        self._pub_sock.setsockopt(zmq.SNDHWM, 0 if cfg.lossless else 1000)
-        self._ctl_sock = self._context.socket(zmq.REP)
-        self._ctl_sock.setsockopt(zmq.LINGER, 0)
+        self.model.warm_up(sorted({1} | ({cfg.max_batch} if cfg.lossless else set())))
         try:
-            if cfg.frames_bind:
-                self._frames_sock.bind(cfg.frames)
+            if cfg.frames_pattern == "sub":
+                # The receive thread keeps only the newest frame itself (and counts what it replaces), so
+                # the socket is not conflated: latest mode gets a short queue, so that a starved receiver
+                # loses old frames (seen as sequence gaps) rather than handing stale ones on; lossless a
+                # deep one.
+                self._frames = Subscriber(cfg.frames, [Frame.TOPIC], latest_only=False, curve=cfg.frames_curve,
+                                          bind=cfg.frames_bind, rcvhwm=0 if cfg.lossless else 4,
+                                          context=self._context)
             else:
-                self._frames_sock.connect(cfg.frames)
-            self._pub_sock.bind(cfg.publish)
-            self._ctl_sock.bind(cfg.control)
+                self._frames = Puller(cfg.frames, bind=cfg.frames_bind, curve=cfg.frames_curve,
+                                      rcvhwm=max(1, cfg.lossless_queue), context=self._context)
+            self._publisher = Publisher(cfg.publish, curve=cfg.server_curve, context=self._context,
+                                        stream=self.stream_id, sndhwm=0 if cfg.lossless else 256)
+            self._control = ControlServer(self._handle_request, cfg.control, curve=cfg.server_curve,
+                                          context=self._context, stream=self.stream_id, node=self.node_name)
         except zmq.ZMQError as error:
             self._close_sockets()
             raise OSError(f"cannot open solver sockets (frames {cfg.frames}, publish {cfg.publish}, "
                           f"control {cfg.control}): {error}") from None
-        self.endpoints = {"frames": self._frames_sock.getsockopt_string(zmq.LAST_ENDPOINT) or cfg.frames,
-                          "publish": self._pub_sock.getsockopt_string(zmq.LAST_ENDPOINT),
-                          "control": self._ctl_sock.getsockopt_string(zmq.LAST_ENDPOINT)}
+        self.endpoints = {"frames": self._frames.endpoint, "publish": self._publisher.endpoint,
+                          "control": self._control.endpoint}
         for target, name in ((self._receive_loop, "receive"), (self._solve_loop, "solve"),
                              (self._control_loop, "control")):
             thread = threading.Thread(target=self._guard, args=(target,), name=f"solver-{name}", daemon=True)
@@ -168,10 +154,9 @@ class OnlineSolver:
         self.stop()
 
     def _close_sockets(self):
-        for name in ("_frames_sock", "_pub_sock", "_ctl_sock"):
-            sock = getattr(self, name, None)
-            if sock is not None and not sock.closed:
-                sock.close()
+        for helper in (self._frames, self._publisher, self._control):
+            if helper is not None:
+                helper.close()
 
     def _guard(self, target):
         try:
@@ -190,48 +175,32 @@ class OnlineSolver:
     # --- receive -----------------------------------------------------------------------------------
 
     def _receive_loop(self):
-        sock, cfg = self._frames_sock, self.config
-        poller = zmq.Poller()
-        poller.register(sock, zmq.POLLIN)
+        lossless = self.config.lossless
+        seen_errors = 0
         while not self._stop.is_set():
-            if not poller.poll(POLL_MS):
+            message = self._frames.recv(POLL_MS)
+            tracked = self._frames.stats
+            if tracked.decode_errors + tracked.version_mismatches != seen_errors:
+                seen_errors = tracked.decode_errors + tracked.version_mismatches
+                self._warn("bad", f"dropped a bad message on the frame socket: {tracked.last_error}")
+            if message is None:
                 continue
-            while not self._stop.is_set():
-                try:
-                    message = sock.recv(zmq.NOBLOCK, copy=False)
-                except zmq.Again:
-                    break
-                parts = 1
-                while sock.getsockopt(zmq.RCVMORE):
-                    sock.recv()
-                    parts += 1
-                if parts > 1:
-                    self.stats.count("drops_bad_message")
-                    self._warn("multipart", f"dropped a {parts}-part message on the frame socket; frames are "
-                                            f"single-part msgpack (PROTOCOL.md)")
-                    continue
-                frame = self._check_frame(message.buffer)
-                if frame is None:
-                    continue
-                self.stats.received()
-                if cfg.lossless:
-                    while not self._stop.is_set():
-                        try:
-                            self._fifo.put(frame, timeout=POLL_MS / 1000)
-                            break
-                        except queue.Full:
-                            continue
-                elif self._slot.put(frame) is not None:
-                    self.stats.count("frames_skipped")
+            frame = self._check_frame(message)
+            if frame is None:
+                continue
+            self.stats.received()
+            if lossless:
+                while not self._stop.is_set():
+                    try:
+                        self._fifo.put(frame, timeout=POLL_MS / 1000)
+                        break
+                    except queue.Full:
+                        continue
+            elif self._slot.put(frame) is not None:
+                self.stats.count("frames_skipped")
 
-    def _check_frame(self, buffer) -> Frame | None:
-        try:
-            message = decode(buffer)
-        except ProtocolError as error:
-            self.stats.count("drops_bad_message")
-            self._warn("bad", f"dropped a bad message on the frame socket: {error}")
-            return None
-        if not isinstance(message, Frame) or type(message) is not Frame:
+    def _check_frame(self, message) -> Frame | None:
+        if type(message) is not Frame:
             self.stats.count("drops_wrong_topic")
             self._warn("topic", f"dropped a {type(message).__name__} on the frame socket; expected frame")
             return None
@@ -245,16 +214,7 @@ class OnlineSolver:
                                f"set the capture node's output size to match")
             return None
         message.image = image
-        self._track_sequence(message.header)
         return message
-
-    def _track_sequence(self, header: Header):
-        last_stream, last_seq = self._last_source.get("stream"), self._last_source.get("seq")
-        if last_stream is not None and header.stream != last_stream:
-            self.stats.count("source_restarts")
-        elif last_seq is not None and header.seq > last_seq + 1:
-            self.stats.count("frames_lost", header.seq - last_seq - 1)
-        self._last_source = {"stream": header.stream, "seq": header.seq}
 
     # --- solve and publish -------------------------------------------------------------------------
 
@@ -274,19 +234,14 @@ class OnlineSolver:
         return batch
 
     def _solve_loop(self):
-        last_sent = time.monotonic()
         heartbeat_s = self.config.heartbeat_s
         while not self._stop.is_set():
-            wait_s = min(POLL_MS / 1000, max(0.0, heartbeat_s - (time.monotonic() - last_sent)))
-            batch = self._next_batch(wait_s)
-            if not batch:
-                if time.monotonic() - last_sent >= heartbeat_s:
-                    self._send_heartbeat("waiting-for-frames")
-                    last_sent = time.monotonic()
-                continue
-            self._solve_and_publish(batch)
-            last_sent = time.monotonic()
-        self._send_heartbeat("stopping")
+            batch = self._next_batch(min(POLL_MS / 1000, heartbeat_s))
+            if batch:
+                self._solve_and_publish(batch)
+            elif self._publisher.heartbeat_if_idle(self.node_name, "waiting-for-frames", heartbeat_s):
+                self.stats.count("heartbeats_sent")
+        self._publisher.heartbeat(self.node_name, "stopping")
 
     def _solve_and_publish(self, batch: list[Frame]):
         images = np.stack([f.image for f in batch])
@@ -294,7 +249,7 @@ class OnlineSolver:
         try:
             vertices, coeffs = self.model.solve(images)
         except Exception as error:  # a runtime failure on one frame must not end the session
-            self.stats.count("drops_bad_message", len(batch))
+            self.stats.count("solve_errors", len(batch))
             self._warn("solve", f"solve failed for {len(batch)} frame(s): {type(error).__name__}: {error}")
             return
         solve_ns = time.monotonic_ns() - t0
@@ -303,66 +258,50 @@ class OnlineSolver:
         for i, frame in enumerate(batch):
             src = frame.header
             header = Header(self.stream_id, self.seq, src.t_capture_ns, src.t_wall_ns, src.timecode)
-            self.seq += 1
             t_publish_ns = time.monotonic_ns()
             for message in vertex_frames(self.config.encodings, header, vertices[i], coeffs[i],
                                          solve_ns=solve_ns // len(batch), t_publish_ns=t_publish_ns,
                                          model_id=self.card.model_id, topology=self.card.topology_hash,
                                          source_stream=src.stream, source_seq=src.seq,
                                          confidence=float(confidence[i])):
-                self._pub_sock.send(encode(message), copy=False)
+                self._publisher.send(message)
                 published += 1
+            self.seq += 1
             gap_ns = t_publish_ns - src.t_capture_ns
             if 0 <= gap_ns < SAME_HOST_LATENCY_LIMIT_NS:
                 e2e_ms.append(gap_ns / 1e6)
         self.stats.solved(len(batch), solve_ns / 1e6, e2e_ms, confidence.tolist(), published)
 
-    def _send_heartbeat(self, state: str):
-        header = Header(self.stream_id, max(self.seq - 1, 0), time.monotonic_ns(), time.time_ns())
-        self._pub_sock.send(encode(Heartbeat(header, self.node_name, state)))
-        self.stats.count("heartbeats_sent")
-
     # --- control -----------------------------------------------------------------------------------
 
     def _control_loop(self):
-        sock = self._ctl_sock
-        poller = zmq.Poller()
-        poller.register(sock, zmq.POLLIN)
         while not self._stop.is_set():
-            if not poller.poll(POLL_MS):
-                continue
-            request = sock.recv()
-            while sock.getsockopt(zmq.RCVMORE):
-                sock.recv()
-            self.stats.count("control_requests")
-            sock.send(self.answer(request))
+            self._control.poll(POLL_MS)
 
-    def answer(self, request_bytes: bytes) -> bytes:
-        """The encoded reply to one control request; never raises (a REP socket must always answer)."""
-        header = Header(self.stream_id, self.seq, time.monotonic_ns(), time.time_ns())
-        try:
-            request = decode(request_bytes)
-        except ProtocolError as error:
-            self.stats.count("control_errors")
-            code = "unsupported-version" if error.field == "hdr.ver" else "bad-request"
-            return encode(ErrorReply(header, code, f"undecodable request: {error}"))
-        if not isinstance(request, Request):
-            self.stats.count("control_errors")
-            return encode(ErrorReply(header, "unknown-request", f"expected a request (req.describe, req.stats, "
-                                                                f"req.ping), got {type(request).__name__}"))
-        try:
-            if request.kind == "ping":
-                return encode(Pong(header, self.node_name))
-            if request.kind == "stats":
-                return encode(StatsReply(header, self.stats_dict()))
-            return encode(self.describe_reply(header))
-        except Exception as error:
-            self.stats.count("control_errors")
-            log.exception("control request %s failed", request.kind)
-            return encode(ErrorReply(header, "internal", f"{type(error).__name__}: {error}"))
+    def _handle_request(self, request: Request):
+        """ControlServer handler: it answers undecodable or unknown requests itself."""
+        header = self._control.header()
+        if request.kind == "ping":
+            return Pong(header, self.node_name)
+        if request.kind == "stats":
+            return StatsReply(header, self.stats_dict())
+        if request.kind == "describe":
+            return self.describe_reply(header)
+        return None
 
     def stats_dict(self) -> dict:
         out = self.stats.snapshot()
+        if self._frames is not None:
+            tracked = self._frames.stats
+            out.update({"drops_bad_message": tracked.decode_errors, "drops_bad_version": tracked.version_mismatches,
+                        "frames_lost": tracked.sequence_gaps, "source_restarts": tracked.restarts,
+                        "source_heartbeats": tracked.heartbeats, "source_regressions": tracked.regressions})
+        if self._control is not None:
+            counters = self._control.counters
+            out.update({"control_requests": counters.requests, "control_errors": counters.bad_requests
+                        + counters.handler_errors})
+        if self._publisher is not None:
+            out["messages_sent"] = self._publisher.sent
         out.update({"node": self.node_name, "mode": "lossless" if self.config.lossless else "latest",
                     "provider": self.model.provider, "model_id": self.card.model_id,
                     "quantization": self.model.quantization, "encodings": ",".join(self.config.encodings),

@@ -19,10 +19,11 @@ class NodeStats:
         self._clock = clock
         self._lock = threading.Lock()
         self._started_ns = clock()
-        self.counters = {"frames_received": 0, "frames_solved": 0, "frames_skipped": 0, "frames_lost": 0,
-                         "drops_bad_message": 0, "drops_wrong_size": 0, "drops_wrong_topic": 0,
-                         "source_restarts": 0, "messages_published": 0, "heartbeats_sent": 0,
-                         "control_requests": 0, "control_errors": 0}
+        # Socket-level counts (bad messages, sequence gaps, restarts, control errors) come from the
+        # protocol.sockets helpers' own bookkeeping; these are the solver's.
+        self.counters = {"frames_received": 0, "frames_solved": 0, "frames_skipped": 0, "drops_wrong_size": 0,
+                         "drops_wrong_topic": 0, "solve_errors": 0, "messages_published": 0,
+                         "heartbeats_sent": 0}
         self._arrivals_ns: deque[int] = deque()
         self._publishes_ns: deque[int] = deque()
         self._solve_ms: deque[float] = deque(maxlen=TIMING_SAMPLES)

@@ -6,7 +6,17 @@ import numpy as np
 import pytest
 import zmq
 
-from protocol import DescribeReply, ErrorReply, Frame, Heartbeat, Pong, StatsReply, VertexFrame, encode
+from protocol import (
+    DescribeReply,
+    ErrorReply,
+    Frame,
+    Heartbeat,
+    Pong,
+    Preview,
+    StatsReply,
+    VertexFrame,
+    encode,
+)
 from solver_node.confidence import ConfidenceScorer
 from solver_node.frames import decode_vertices
 from solver_node.model import SolverModel
@@ -94,6 +104,7 @@ def test_lossless_every_frame_in_order_all_encodings(model, context):
         # f16 must be the f32 result rounded, not a different solve
         f16 = np.stack([m.data for m in by_encoding["f16"]])
         np.testing.assert_array_equal(f16, want_vertices.astype(np.float16))
+        assert wait_until(lambda: node.stats_dict()["frames_solved"] == len(sent))
         stats = request(context, node.endpoints["control"], "stats").stats
         assert stats["frames_received"] == stats["frames_solved"] == len(sent)
         assert stats["frames_skipped"] == 0 and stats["frames_lost"] == 0
@@ -147,21 +158,26 @@ def test_bad_input_is_counted_and_the_node_keeps_serving(model, context):
     node = start_node(model, context, endpoint, frames_pattern="pull", lossless=True)
     try:
         verts = ready_subscriber(context, node, ["verts/f32"])
-        good = encode(make_frame(0, random_images(1, INPUT_HW)[0]))
+        image = random_images(1, INPUT_HW)[0]
+        good = encode(make_frame(5, image))
         push.send(b"\x00garbage that is not msgpack \xff\xff")
         push.send(good[: len(good) // 2])  # truncated
-        push.send_multipart([good, b"extra part"])
         push.send(encode(make_frame(1, random_images(1, (INPUT_HW[0] + 2, INPUT_HW[1]))[0])))  # wrong size
         push.send(encode(make_frame(2, np.zeros((*INPUT_HW, 3), np.uint8))))  # colour, not gray
-        push.send(encode(Heartbeat(make_frame(3, good[:1]).header, "capture", "idle")))  # not a frame
+        preview = make_frame(3, image)
+        push.send(encode(Preview(preview.header, image, preview.crop, preview.source_size)))  # not a frame
+        # a multipart message: frames are single-part, so the stray second part is a bad message
+        push.send_multipart([encode(make_frame(4, image)), b"extra part"])
         push.send(good)
-        got = collect(verts, 1)
-        assert [m.source_seq for m in got] == [0]
+        got = collect(verts, 2)
+        assert [m.source_seq for m in got] == [4, 5]
+        # the counters are updated just after publishing: let the solve thread get there
+        assert wait_until(lambda: node.stats_dict()["frames_solved"] == 2)
         stats = request(context, node.endpoints["control"], "stats").stats
         assert stats["drops_bad_message"] == 3
         assert stats["drops_wrong_size"] == 2
         assert stats["drops_wrong_topic"] == 1
-        assert stats["frames_solved"] == 1
+        assert stats["frames_solved"] == 2
         pong = request(context, node.endpoints["control"], "ping")
         assert isinstance(pong, Pong) and pong.node == "solver"
     finally:
@@ -216,7 +232,7 @@ def test_control_describe_stats_ping_and_bad_requests(model, context):
         garbage = request(context, node.endpoints["control"], b"\x93not a request")
         assert isinstance(garbage, ErrorReply) and garbage.code == "bad-request"
         wrong_kind = request(context, node.endpoints["control"], encode(make_frame(0, np.zeros(INPUT_HW, np.uint8))))
-        assert isinstance(wrong_kind, ErrorReply) and wrong_kind.code == "unknown-request"
+        assert isinstance(wrong_kind, ErrorReply) and wrong_kind.code == "bad-request"
         # the node still answers after bad requests
         assert isinstance(request(context, node.endpoints["control"], "ping"), Pong)
         assert request(context, node.endpoints["control"], "stats").stats["control_errors"] == 2
