@@ -2,8 +2,14 @@
 f32/f16/pca decoding, optional capture preview, and the stream status a supervisor reads off the HUD.
 
 Everything is non-blocking (`poll` returns within its timeout) so a window stays responsive while the
-solver is away. It must never block on a socket without a timeout, never raise on a bad message
-(those are skipped and counted), and never render: it hands back vertex arrays.
+solver is away: describe runs on a worker thread through protocol.sockets.ControlClient (timeout and
+reconnect), frames come through protocol.sockets.Subscriber. It must never block on a socket without
+a timeout, never raise on a bad message (those are skipped and counted), and never render.
+
+Latest-only: every poll drains what arrived and hands back only the newest frame. The vertex socket
+keeps a short queue instead of ZMQ_CONFLATE so the two losses a supervisor must tell apart stay
+separate: "dropped" (sequence gaps: lost before reaching us) and "skipped" (arrived, but a newer frame
+came before the screen could show it: the viewer is the slow one). The preview socket conflates.
 
 Status, in priority order:
     waiting    no describe answered yet (the solver is not up, or not reachable)
@@ -13,7 +19,8 @@ Status, in priority order:
 """
 
 import logging
-import random
+import queue
+import threading
 import time
 from dataclasses import dataclass, field
 
@@ -21,7 +28,8 @@ import numpy as np
 import zmq
 
 import protocol
-from protocol.messages import topic_prefix
+from protocol.curve import CurveClient
+from protocol.sockets import ControlClient, ControlTimeout, Subscriber
 
 log = logging.getLogger(__name__)
 
@@ -86,65 +94,24 @@ def decode_vertices(frame: protocol.VertexFrame, describe: protocol.DescribeRepl
     return np.array(frame.data, dtype=np.float32)  # a copy: the message buffer is read-only
 
 
-class _ControlRequester:
-    """One outstanding describe request on a REQ socket; a timeout throws the socket away (lazy pirate),
-    because a REQ socket whose peer vanished is stuck in its send/recv state machine for good."""
-
-    def __init__(self, zctx: zmq.Context, endpoint: str, timeout_ms: int):
-        self.zctx, self.endpoint, self.timeout_ms = zctx, endpoint, timeout_ms
-        self.socket: zmq.Socket | None = None
-        self.sent_ns: int | None = None
-        self.seq = 0
-        self.stream = random.getrandbits(63)
-
-    def send_describe(self) -> None:
-        if self.socket is None:
-            self.socket = self.zctx.socket(zmq.REQ)
-            self.socket.setsockopt(zmq.LINGER, 0)
-            self.socket.connect(self.endpoint)
-        self.seq += 1
-        header = protocol.Header(stream=self.stream, seq=self.seq, t_capture_ns=time.monotonic_ns(),
-                                 t_wall_ns=time.time_ns())
-        self.socket.send(protocol.encode(protocol.Request(header, "describe")))
-        self.sent_ns = time.monotonic_ns()
-
-    @property
-    def pending(self) -> bool:
-        return self.sent_ns is not None
-
-    def expired(self, now_ns: int) -> bool:
-        return self.sent_ns is not None and now_ns - self.sent_ns > self.timeout_ms * 1_000_000
-
-    def reset(self) -> None:
-        if self.socket is not None:
-            self.socket.close(linger=0)
-        self.socket, self.sent_ns = None, None
-
-    def take_reply(self) -> bytes | None:
-        if self.socket is None or self.sent_ns is None:
-            return None
-        try:
-            raw = self.socket.recv(zmq.NOBLOCK)
-        except zmq.Again:
-            return None
-        self.sent_ns = None
-        return raw
-
-
 class StreamClient:
     """Connects to a solver's vertex PUB and control REP (and optionally a capture preview PUB).
 
     Call `poll(timeout_ms)` from the render loop; it returns the newest new frame or None.
+    `curve` secures the solver sockets, `preview_curve` the capture's (protocol.curve.CurveClient).
     """
 
     def __init__(self, connect: str, control: str, preview: str | None = None, *, encoding: str = "auto",
                  stale_ms: int = 1000, describe_timeout_ms: int = 1000, restarted_hold_ms: int = 2000,
-                 receive_hwm: int = 64, zmq_context: zmq.Context | None = None):
+                 receive_hwm: int = 64, curve: CurveClient | None = None, preview_curve: CurveClient | None = None,
+                 zmq_context: zmq.Context | None = None):
         if encoding not in ("auto", *ENCODING_PREFERENCE):
             raise ValueError(f"encoding: expected auto, f32, f16 or pca, got {encoding!r}")
         self.connect_endpoint, self.control_endpoint, self.preview_endpoint = connect, control, preview
         self.encoding_choice = encoding
         self.stale_ms, self.restarted_hold_ms = stale_ms, restarted_hold_ms
+        self.describe_timeout_ms, self.receive_hwm = describe_timeout_ms, receive_hwm
+        self._curve = curve
         self._zctx = zmq_context or zmq.Context.instance()
         self.counts = StreamCounts()
         self.describe: protocol.DescribeReply | None = None
@@ -157,22 +124,26 @@ class StreamClient:
         self._last_seq: int | None = None
         self._last_activity_ns: int | None = None
         self._restarted_at_ns: int | None = None
-        self._need_describe = True
+        self._own_errors = 0  # bad describe replies and unexpected message types
+        self._retired_errors = self._retired_gaps = 0  # totals of subscribers replaced on an encoding change
 
-        self._sub = self._zctx.socket(zmq.SUB)
-        self._sub.setsockopt(zmq.LINGER, 0)
-        self._sub.setsockopt(zmq.RCVHWM, receive_hwm)
-        self._sub.setsockopt(zmq.SUBSCRIBE, topic_prefix(protocol.Heartbeat.TOPIC))
-        self._sub.connect(connect)
-        self._subscribed: set[str] = set()
+        self._sub: Subscriber | None = None
+        self._subscribe(None if encoding == "auto" else encoding)
         self._preview = None
         if preview:
-            self._preview = self._zctx.socket(zmq.SUB)
-            self._preview.setsockopt(zmq.LINGER, 0)
-            self._preview.setsockopt(zmq.RCVHWM, 4)  # pictures are big and only the newest matters
-            self._preview.setsockopt(zmq.SUBSCRIBE, topic_prefix(protocol.Preview.TOPIC))
-            self._preview.connect(preview)
-        self._control = _ControlRequester(self._zctx, control, describe_timeout_ms)
+            # Pictures are big and only the newest matters: conflate.
+            self._preview = Subscriber(preview, [protocol.Preview.TOPIC], latest_only=True, curve=preview_curve,
+                                       context=self._zctx)
+
+        # Describe worker: `_wanted` moves when a (new) describe is needed; `_accepted` is the request
+        # generation of the describe in use. Only the worker thread touches its ControlClient.
+        self._wanted, self._accepted = 1, 0
+        self._served = 0
+        self._reask_at_ns: int | None = None
+        self._results: queue.Queue = queue.Queue()
+        self._stop = threading.Event()
+        self._worker = threading.Thread(target=self._describe_worker, name=f"describe {control}", daemon=True)
+        self._worker.start()
 
     # --- status -------------------------------------------------------------------------------------
 
@@ -190,68 +161,71 @@ class StreamClient:
     def model_id(self) -> str:
         return "" if self.describe is None else self.describe.model_id
 
-    # --- the loop -----------------------------------------------------------------------------------
+    @property
+    def describing(self) -> bool:
+        """A describe is outstanding (first one, after a restart, or after a surprising frame)."""
+        return self.describe is None or self._accepted < self._wanted
 
-    def poll(self, timeout_ms: int = 0) -> SolvedFrame | None:
-        """Advance describe, drain every socket, return the newest new vertex frame (older ones count as skipped)."""
-        self._drive_describe()
-        deadline = time.monotonic_ns() + max(0, timeout_ms) * 1_000_000
-        newest: SolvedFrame | None = None
-        while True:
-            wait_ms = max(0, (deadline - time.monotonic_ns()) // 1_000_000)
-            poller = zmq.Poller()
-            poller.register(self._sub, zmq.POLLIN)
-            if self._preview is not None:
-                poller.register(self._preview, zmq.POLLIN)
-            control = self._control.socket if self._control.pending else None
-            if control is not None:
-                poller.register(control, zmq.POLLIN)  # a describe answer ends the wait early
-            ready = dict(poller.poll(min(wait_ms, self._control.timeout_ms) if newest is None else 0))
-            if control is not None and control in ready or self._control.expired(time.monotonic_ns()):
-                self._drive_describe()
-            if self._preview is not None and self._preview in ready:
-                self._drain_preview()
-            if self._sub in ready:
-                frame = self._drain_vertices()
-                if frame is not None:
-                    if newest is not None:
-                        self.counts.skipped += 1
-                    newest = frame
-            if newest is not None or time.monotonic_ns() >= deadline:
-                break
-        if newest is not None:
-            self.counts.frames += 1
-        return newest
+    def _ask_describe(self) -> None:
+        if self._accepted >= self._wanted:
+            self._wanted += 1
 
-    def _drive_describe(self) -> None:
-        now = time.monotonic_ns()
-        raw = self._control.take_reply()
-        if raw is not None:
-            self._accept_describe(raw)
-        elif self._control.expired(now):
-            self.counts.describe_retries += 1
-            self.last_error = f"no describe answer from {self.control_endpoint} within {self._control.timeout_ms} ms"
-            log.info("%s; retrying on a fresh socket", self.last_error)
-            self._control.reset()
-        if self._need_describe and not self._control.pending:
-            self._control.send_describe()
+    # --- the describe worker ------------------------------------------------------------------------
 
-    def _accept_describe(self, raw: bytes) -> None:
+    def _describe_worker(self) -> None:
+        client = ControlClient(self.control_endpoint, timeout_ms=self.describe_timeout_ms, retries=0,
+                               curve=self._curve, context=self._zctx)
+        pause_s = self.describe_timeout_ms / 1000
         try:
-            reply = protocol.decode(raw)
-        except protocol.ProtocolError as error:
-            self.counts.decode_errors += 1
-            self.last_error = f"bad describe reply from {self.control_endpoint}: {error}"
-            log.warning(self.last_error)
-            return
-        if isinstance(reply, protocol.ErrorReply):
-            self.last_error = f"solver refused describe: {reply.code}: {reply.message}"
-            log.warning(self.last_error)
-            return
+            while not self._stop.is_set():
+                wanted = self._wanted
+                if wanted <= self._served:
+                    self._stop.wait(0.01)
+                    continue
+                try:
+                    reply = client.request("describe")
+                except ControlTimeout as error:
+                    self._results.put(("timeout", wanted, str(error)))
+                    continue  # ControlClient already reopened its socket: ask again at once
+                except protocol.ProtocolError as error:
+                    self._results.put(("bad", wanted, f"bad describe reply from {self.control_endpoint}: {error}"))
+                    self._stop.wait(pause_s)
+                    continue
+                if isinstance(reply, protocol.ErrorReply):
+                    self._results.put(("bad", wanted, f"solver refused describe: {reply.code}: {reply.message}"))
+                    self._stop.wait(pause_s)
+                    continue
+                self._served = wanted
+                self._results.put(("reply", wanted, reply))
+        finally:
+            client.close()
+
+    def _take_describe_results(self, now_ns: int) -> None:
+        if self._reask_at_ns is not None and now_ns >= self._reask_at_ns:
+            self._reask_at_ns = None
+            self._ask_describe()
+        while True:
+            try:
+                kind, generation, payload = self._results.get_nowait()
+            except queue.Empty:
+                return
+            if kind == "timeout":
+                self.counts.describe_retries += 1
+                self.last_error = payload
+                log.info("%s; retrying on a fresh socket", payload)
+            elif kind == "bad":
+                self._own_errors += 1
+                self.last_error = payload
+                log.warning(payload)
+            else:
+                self._accept_describe(payload, generation, now_ns)
+
+    def _accept_describe(self, reply, generation: int, now_ns: int) -> None:
         if not isinstance(reply, protocol.DescribeReply):
-            self.counts.decode_errors += 1
+            self._own_errors += 1
             self.last_error = f"expected a describe reply from {self.control_endpoint}, got {type(reply).__name__}"
             log.warning(self.last_error)
+            self._reask(now_ns)
             return
         actual = protocol.topology_hash(reply.rest.shape[0], reply.triangles)
         if actual != reply.topology_hash:
@@ -259,15 +233,21 @@ class StreamClient:
             self.last_error = (f"describe reply: topology_hash {reply.topology_hash} does not match its triangles "
                                f"({actual}); asking again")
             log.warning(self.last_error)
+            self._reask(now_ns)
             return
         self.describe = reply
         self.describe_generation += 1
         self.counts.describes += 1
-        self._need_describe = False
+        self._accepted = max(self._accepted, generation)
         self.last_error = ""
         self._subscribe(self._pick_encoding(reply))
         log.info("described model %s: %d vertices, %d triangles, encoding %s", reply.model_id,
                  reply.rest.shape[0], reply.triangles.shape[0], self.encoding)
+
+    def _reask(self, now_ns: int) -> None:
+        # The worker considers this generation served; a new one after a pause avoids hammering a bad solver.
+        self._accepted = max(self._accepted, self._served)
+        self._reask_at_ns = now_ns + self.describe_timeout_ms * 1_000_000
 
     def _pick_encoding(self, reply: protocol.DescribeReply) -> str:
         if self.encoding_choice != "auto":
@@ -275,14 +255,63 @@ class StreamClient:
         offered = [e for e in ENCODING_PREFERENCE if e in reply.encodings]
         return offered[0] if offered else "f32"
 
-    def _subscribe(self, encoding: str) -> None:
+    def _subscribe(self, encoding: str | None) -> None:
+        """(Re)open the vertex subscriber for one encoding (None: heartbeats only, until describe says)."""
+        if self._sub is not None and encoding == self.encoding:
+            return
+        if self._sub is not None:
+            self._retired_errors += self._sub.stats.decode_errors + self._sub.stats.version_mismatches
+            self._retired_gaps += self._sub.stats.sequence_gaps
+            self._sub.close()
+        topics = [protocol.Heartbeat.TOPIC] + ([f"verts/{encoding}"] if encoding else [])
+        # Not latest_only: a short queue we drain ourselves keeps dropped and skipped apart (see top).
+        self._sub = Subscriber(self.connect_endpoint, topics, latest_only=False, rcvhwm=self.receive_hwm,
+                               curve=self._curve, context=self._zctx)
         self.encoding = encoding
-        topic = f"verts/{encoding}"
-        for old in self._subscribed - {topic}:
-            self._sub.setsockopt(zmq.UNSUBSCRIBE, topic_prefix(old))
-        if topic not in self._subscribed:
-            self._sub.setsockopt(zmq.SUBSCRIBE, topic_prefix(topic))
-        self._subscribed = {topic}
+        self._sub_errors_seen = 0
+
+    # --- the loop -----------------------------------------------------------------------------------
+
+    def poll(self, timeout_ms: int = 0) -> SolvedFrame | None:
+        """Take describe results, drain the sockets, return the newest new vertex frame (older ones: skipped)."""
+        deadline = time.monotonic_ns() + max(0, timeout_ms) * 1_000_000
+        newest: SolvedFrame | None = None
+        while True:
+            now = time.monotonic_ns()
+            self._take_describe_results(now)
+            self._drain_preview()
+            # Wait in short slices so a describe answer or a preview picture is picked up promptly.
+            wait_ms = 0 if newest is not None else int(min(max(0, deadline - now) // 1_000_000, 10))
+            message = self._sub.recv(wait_ms)
+            self._note_socket_error()
+            while message is not None:
+                frame = self._handle(message, time.monotonic_ns())
+                if frame is not None:
+                    if newest is not None:
+                        self.counts.skipped += 1
+                    newest = frame
+                message = self._sub.recv(0)
+                self._note_socket_error()
+            if newest is not None or time.monotonic_ns() >= deadline:
+                break
+        if newest is not None:
+            self.counts.frames += 1
+        self._refresh_counts()
+        return newest
+
+    def _refresh_counts(self) -> None:
+        sub = self._sub.stats
+        preview = self._preview.stats if self._preview is not None else None
+        self.counts.decode_errors = (self._own_errors + self._retired_errors + sub.decode_errors
+                                     + sub.version_mismatches
+                                     + (preview.decode_errors + preview.version_mismatches if preview else 0))
+        self.counts.dropped = self._retired_gaps + sub.sequence_gaps
+
+    def _note_socket_error(self) -> None:
+        errors = self._sub.stats.decode_errors + self._sub.stats.version_mismatches
+        if errors != self._sub_errors_seen:
+            self._sub_errors_seen = errors
+            self.last_error = f"bad message on {self.connect_endpoint}: {self._sub.stats.last_error}"
 
     def _note_stream(self, header: protocol.Header, now_ns: int) -> None:
         """Stream id bookkeeping shared by frames and heartbeats: a new id means the solver restarted."""
@@ -290,60 +319,39 @@ class StreamClient:
             self.counts.restarts += 1
             self._restarted_at_ns = now_ns
             self._last_seq = None
-            self._need_describe = True  # the new process may serve another model
-            self._control.reset()  # a request to the dead process will never be answered
+            self._ask_describe()  # the new process may serve another model
             log.info("solver stream %x restarted as %x; describing again", self._stream, header.stream)
         self._stream = header.stream
         self._last_activity_ns = now_ns
 
-    def _drain_vertices(self) -> SolvedFrame | None:
-        newest = None
-        while True:
-            try:
-                raw = self._sub.recv(zmq.NOBLOCK, copy=False)
-            except zmq.Again:
-                return newest
-            now = time.monotonic_ns()
-            try:
-                msg = protocol.decode(raw.buffer)
-            except protocol.ProtocolError as error:
-                self.counts.decode_errors += 1
-                self.last_error = f"bad message on {self.connect_endpoint}: {error}"
-                log.debug(self.last_error)
-                continue
-            if isinstance(msg, protocol.Heartbeat):
-                self.counts.heartbeats += 1
-                self.latest_heartbeat = msg
-                self._note_stream(msg.header, now)
-                continue
-            if not isinstance(msg, protocol.VertexFrame):
-                self.counts.decode_errors += 1
-                continue
-            self._note_stream(msg.header, now)
-            if self._last_seq is not None:
-                if msg.header.seq <= self._last_seq:
-                    continue  # duplicate (another encoding of the same frame) or reordered: never go back
-                self.counts.dropped += msg.header.seq - self._last_seq - 1
-            self._last_seq = msg.header.seq
-            frame = self._solve(msg, now)
-            if frame is not None:
-                if newest is not None:
-                    self.counts.skipped += 1
-                newest = frame
+    def _handle(self, msg, now_ns: int) -> SolvedFrame | None:
+        if isinstance(msg, protocol.Heartbeat):
+            self.counts.heartbeats += 1
+            self.latest_heartbeat = msg
+            self._note_stream(msg.header, now_ns)
+            return None
+        if not isinstance(msg, protocol.VertexFrame):
+            self._own_errors += 1
+            return None
+        self._note_stream(msg.header, now_ns)
+        if self._last_seq is not None and msg.header.seq <= self._last_seq:
+            return None  # a duplicate or a replayed old frame: never go back in time
+        self._last_seq = msg.header.seq
+        return self._solve(msg, now_ns)
 
     def _solve(self, msg: protocol.VertexFrame, now_ns: int) -> SolvedFrame | None:
         d = self.describe
         if d is None:
             return None
         if msg.topology_hash != d.topology_hash or (msg.encoding == "pca" and msg.model_id != d.model_id):
-            if not self._need_describe:  # during a restart's re-describe this is expected, not an error
+            if not self.describing:  # during a restart's re-describe this is expected, not an error
                 self.counts.mismatched += 1
                 self.last_error = (f"frame topology {msg.topology_hash} / model {msg.model_id} differs from the "
                                    f"described {d.topology_hash} / {d.model_id}; describing again")
-                self._need_describe = True
+                self._ask_describe()
             return None
         if msg.model_id != d.model_id:
-            self._need_describe = True  # same mesh, new model: still drawable, but the HUD must name it
+            self._ask_describe()  # same mesh, new model: still drawable, but the HUD must name it
         try:
             vertices = decode_vertices(msg, d)
         except ValueError as error:
@@ -357,28 +365,19 @@ class StreamClient:
         return SolvedFrame(vertices, msg, now_ns, latency_ms(msg.header, now_ns, time.time_ns()), msg.model_id)
 
     def _drain_preview(self) -> None:
-        while True:
-            try:
-                raw = self._preview.recv(zmq.NOBLOCK, copy=False)
-            except zmq.Again:
-                return
-            try:
-                msg = protocol.decode(raw.buffer)
-            except protocol.ProtocolError as error:
-                self.counts.decode_errors += 1
-                self.last_error = f"bad message on {self.preview_endpoint}: {error}"
-                continue
+        if self._preview is None:
+            return
+        while (msg := self._preview.recv(0)) is not None:
             if isinstance(msg, protocol.Preview):
                 self.latest_preview = msg.image
                 self.counts.previews += 1
-            elif not isinstance(msg, protocol.Heartbeat):
-                self.counts.decode_errors += 1
 
     def close(self) -> None:
-        self._control.reset()
-        self._sub.close(linger=0)
+        self._stop.set()
+        self._worker.join(timeout=self.describe_timeout_ms / 1000 + 1)
+        self._sub.close()
         if self._preview is not None:
-            self._preview.close(linger=0)
+            self._preview.close()
 
     def __enter__(self):
         return self
