@@ -97,6 +97,7 @@ def main():
 @click.option("--publish", default=DEFAULT_PUBLISH, help="Latest-only frame PUB for the live solver ('' = off).")
 @click.option("--preview", default=DEFAULT_PREVIEW, help="Preview picture + heartbeat PUB for viewers ('' = off).")
 @click.option("--preview-hz", type=click.FloatRange(min=0), default=5.0, help="Preview pictures per second.")
+@click.option("--preview-width", type=click.IntRange(min=16), default=480, help="Preview pictures' width, px.")
 @click.option("--lossless", default=None, metavar="ENDPOINT",
               help=f"Also PUSH every frame in order for an offline solver, e.g. {DEFAULT_LOSSLESS}.")
 @click.option("--take", type=click.Path(file_okay=False), default=None, help="Record a take into this new directory.")
@@ -113,7 +114,7 @@ def main():
               help="At the end, keep pushing the lossless backlog this long.")
 @click.option("--heartbeat-s", type=click.FloatRange(min=0.05), default=1.0, help="Heartbeat period when idle.")
 @click.option("--progress/--no-progress", default=True, help="Show a tqdm status line.")
-def run_command(source, crop, model, actor, out_hw, fps, publish, preview, preview_hz, lossless, take, raw, realtime,
+def run_command(source, crop, model, actor, out_hw, fps, publish, preview, preview_hz, preview_width, lossless, take, raw, realtime,
                 frames, tc_mode, tc_start, tc_rate, segment_frames, drain_s, heartbeat_s, progress):
     """Capture: source -> preprocess -> take + solver + preview, printing frames captured/published/recorded."""
     try:
@@ -123,7 +124,7 @@ def run_command(source, crop, model, actor, out_hw, fps, publish, preview, previ
         raise click.BadParameter(str(error)) from None
     config = CaptureConfig(source=source, realtime=realtime, fps=fps, crop=crop, model=model, actor=actor,
                            out_hw=parse_hw(out_hw) if out_hw else None, publish=publish or None,
-                           preview=preview or None, preview_hz=preview_hz, lossless=lossless or None, take=take,
+                           preview=preview or None, preview_hz=preview_hz, preview_width_px=preview_width, lossless=lossless or None, take=take,
                            raw=raw, frames=frames, timecode=timecode, heartbeat_s=heartbeat_s, drain_s=drain_s,
                            segment_frames=segment_frames)
     bar = None

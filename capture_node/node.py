@@ -17,7 +17,7 @@ from capture_node.publish import LivePublisher, LosslessPusher, PreviewPublisher
 from capture_node.sources import ReconnectingSource, Source, SourceEvent, open_source
 from capture_node.take import TakeError, TakeWriter
 from capture_node.timing import FrameStamper, TimecodeSettings
-from protocol import Frame, Heartbeat
+from protocol import Frame
 
 DEFAULT_PUBLISH = "tcp://127.0.0.1:5550"
 DEFAULT_PREVIEW = "tcp://127.0.0.1:5551"
@@ -44,6 +44,7 @@ class CaptureConfig:
     publish: str | None = DEFAULT_PUBLISH
     preview: str | None = DEFAULT_PREVIEW
     preview_hz: float = 5.0
+    preview_width_px: int = 480
     lossless: str | None = None
     take: str | None = None
     raw: bool = False
@@ -60,7 +61,6 @@ class CaptureConfig:
 class CaptureCounts:
     captured: int = 0
     published: int = 0
-    publish_dropped: int = 0
     recorded: int = 0
     pushed: int = 0
     push_undelivered: int = 0
@@ -75,8 +75,6 @@ class CaptureCounts:
         parts = [f"captured {self.captured}", f"published {self.published}", f"recorded {self.recorded}"]
         if self.pushed or self.push_undelivered:
             parts.append(f"pushed {self.pushed}")
-        if self.publish_dropped:
-            parts.append(f"pub-dropped {self.publish_dropped}")
         if self.source_failures:
             parts.append(f"source failures {self.source_failures} (reconnects {self.reconnects})")
         return ", ".join(parts)
@@ -116,10 +114,11 @@ class CaptureNode:
         failure: Exception | None = None
         try:
             if cfg.publish:
-                live = LivePublisher(cfg.publish)
+                live = LivePublisher(cfg.publish, stream=self.stamper.stream)
                 self.endpoints["publish"] = live.endpoint
             if cfg.preview:
-                preview = PreviewPublisher(cfg.preview, rate_hz=cfg.preview_hz)
+                preview = PreviewPublisher(cfg.preview, stream=self.stamper.stream, rate_hz=cfg.preview_hz,
+                                           max_width_px=cfg.preview_width_px)
                 self.endpoints["preview"] = preview.endpoint
             if cfg.lossless:
                 pusher = LosslessPusher(cfg.lossless)
@@ -163,8 +162,8 @@ class CaptureNode:
                     self.take.write(message, raw=frame.image if cfg.raw else None, source_index=frame.index)
                 if pusher is not None:
                     pusher.offer(message)
-                if live is not None and live.send(message):
-                    counts.published = live.sent
+                if live is not None:
+                    live.send(message)
                 if preview is not None and preview.offer(header, frame.image, crop_tuple, source_size, take_name):
                     counts.previews = preview.sent
                 self._update(live, pusher)
@@ -210,17 +209,15 @@ class CaptureNode:
         return take
 
     def _heartbeat(self, live, preview, state: str) -> None:
-        header = self.stamper.idle_header(time.monotonic_ns(), time.time_ns())
-        if live is not None:
-            live.send(Heartbeat(header, "capture", state))
-        if preview is not None:
-            preview.heartbeat(header, state)
+        for publisher in (live, preview):
+            if publisher is not None:
+                publisher.heartbeat(state)
         self.counts.heartbeats += 1
 
     def _update(self, live, pusher) -> None:
         c = self.counts
         if live is not None:
-            c.published, c.publish_dropped = live.sent, live.dropped
+            c.published = live.sent
         if self.take is not None:
             c.recorded = self.take.frames_recorded
             c.max_take_queue = self.take.max_queue_depth

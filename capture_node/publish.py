@@ -2,7 +2,8 @@
 
 Three sockets, all bound by the capture node (the endpoint table in docs/INTERFACES.md):
 - live frames, PUB: latest-only. A short send queue, so a slow solver sees fresh frames and the sender
-  never blocks; frames that do not fit are counted as dropped (the take still has them).
+  never blocks; frames that do not fit are dropped by ZeroMQ and show as sequence gaps at the receiver
+  (the take still has them).
 - lossless frames, PUSH: every frame, in order, on its own thread. When a take is recorded, the frames
   are read back from the take on disk, so a stalled solver grows a backlog on disk, never in memory.
 - preview, PUB: a downscaled colour picture at a few frames per second (protocol.Preview) plus
@@ -16,60 +17,50 @@ import time
 
 import cv2
 import numpy as np
-import zmq
 
-from protocol import Frame, Header, Heartbeat, Preview, encode
+from protocol import Frame, Header, Preview
+from protocol.sockets import Publisher, Pusher, SendTimeout
+
+NODE = "capture"
 
 
-def _bind(context: zmq.Context, kind: int, endpoint: str, sndhwm: int) -> zmq.Socket:
-    socket = context.socket(kind)
-    socket.setsockopt(zmq.SNDHWM, sndhwm)
-    socket.setsockopt(zmq.LINGER, 0)
+def _open(factory, endpoint: str, **options):
     try:
-        socket.bind(endpoint)
-    except zmq.ZMQError as error:
-        socket.close()
+        return factory(endpoint, **options)
+    except Exception as error:  # zmq.ZMQError and friends: say which endpoint and why
         raise OSError(f"cannot bind {endpoint}: {error} (another capture node running? choose another port)") from None
-    return socket
-
-
-def bound_endpoint(socket: zmq.Socket) -> str:
-    """The endpoint actually bound (resolves tcp://127.0.0.1:* to the ephemeral port)."""
-    return socket.getsockopt_string(zmq.LAST_ENDPOINT)
 
 
 class LivePublisher:
-    """Latest-only PUB of Frames; never blocks, counts what the send queue had no room for."""
+    """Latest-only PUB of Frames: a send queue of a couple of frames, so a slow solver gets fresh ones.
 
-    def __init__(self, endpoint: str, context: zmq.Context | None = None, queue_frames: int = 2):
-        self.context = context or zmq.Context.instance()
-        self.socket = _bind(self.context, zmq.PUB, endpoint, queue_frames)
-        self.endpoint = bound_endpoint(self.socket)
+    PUB never blocks and drops silently past its queue; receivers see those as sequence gaps.
+    """
+
+    def __init__(self, endpoint: str, stream: int | None = None, queue_frames: int = 2, curve=None):
+        self.publisher = _open(Publisher, endpoint, sndhwm=queue_frames, stream=stream, curve=curve)
+        self.endpoint = self.publisher.endpoint
         self.sent = 0
-        self.dropped = 0
 
-    def send(self, message) -> bool:
-        try:
-            self.socket.send(encode(message), zmq.NOBLOCK)
-        except zmq.Again:
-            self.dropped += 1
-            return False
-        if isinstance(message, Frame):
-            self.sent += 1
+    def send(self, frame: Frame) -> bool:
+        self.publisher.send(frame)
+        self.sent += 1
         return True
 
+    def heartbeat(self, state: str) -> None:
+        self.publisher.heartbeat(NODE, state)
+
     def close(self) -> None:
-        self.socket.close(linger=0)
+        self.publisher.close()
 
 
 class PreviewPublisher:
     """A few pictures per second of the (raw, colour) source frame, downscaled, for operator screens."""
 
-    def __init__(self, endpoint: str, context: zmq.Context | None = None, rate_hz: float = 5.0,
-                 max_width_px: int = 480):
-        self.context = context or zmq.Context.instance()
-        self.socket = _bind(self.context, zmq.PUB, endpoint, 4)
-        self.endpoint = bound_endpoint(self.socket)
+    def __init__(self, endpoint: str, stream: int | None = None, rate_hz: float = 5.0, max_width_px: int = 480,
+                 curve=None):
+        self.publisher = _open(Publisher, endpoint, sndhwm=4, stream=stream, curve=curve)
+        self.endpoint = self.publisher.endpoint
         self.period_ns = int(1e9 / rate_hz) if rate_hz > 0 else 0
         self.max_width_px = max_width_px
         self._last_ns = -(2**62)
@@ -92,25 +83,20 @@ class PreviewPublisher:
             image = cv2.resize(image, (self.max_width_px, max(1, round(height * scale))), interpolation=cv2.INTER_AREA)
         if image.dtype != np.uint8:
             image = (image >> 8).astype(np.uint8)
-        # Previews have their own sequence (they are a sample of the frames, not a lossy copy of them).
+        # Previews have their own sequence: they are a sample of the frames, and a viewer counting
+        # gaps on this topic must not see every skipped frame as a loss.
         preview_header = Header(header.stream, self.seq, header.t_capture_ns, header.t_wall_ns, header.timecode)
-        try:
-            self.socket.send(encode(Preview(preview_header, image, tuple(crop), tuple(source_size), take)), zmq.NOBLOCK)
-        except zmq.Again:
-            return False
+        self.publisher.send(Preview(preview_header, image, tuple(crop), tuple(source_size), take))
         self.seq += 1
         self.sent += 1
         return True
 
-    def heartbeat(self, header: Header, state: str) -> None:
-        try:
-            self.socket.send(encode(Heartbeat(header, "capture", state)), zmq.NOBLOCK)
-            self.heartbeats += 1
-        except zmq.Again:
-            pass
+    def heartbeat(self, state: str) -> None:
+        self.publisher.heartbeat(NODE, state)
+        self.heartbeats += 1
 
     def close(self) -> None:
-        self.socket.close(linger=0)
+        self.publisher.close()
 
 
 class LosslessPusher:
@@ -121,10 +107,9 @@ class LosslessPusher:
     `drain_s` seconds (a solver that connects late still gets the whole take) and reports what is left.
     """
 
-    def __init__(self, endpoint: str, context: zmq.Context | None = None, take=None, sndhwm: int = 64):
-        self.context = context or zmq.Context.instance()
-        self.socket = _bind(self.context, zmq.PUSH, endpoint, sndhwm)
-        self.endpoint = bound_endpoint(self.socket)
+    def __init__(self, endpoint: str, take=None, curve=None):
+        self.pusher = _open(Pusher, endpoint, curve=curve)
+        self.endpoint = self.pusher.endpoint
         self.take = take
         self.pushed = 0
         self.offered = 0
@@ -175,15 +160,14 @@ class LosslessPusher:
     def _run(self) -> None:
         try:
             while (frame := self._next()) is not None:
-                payload = encode(frame)
                 while True:
                     if self._expired():
                         return
                     try:
-                        self.socket.send(payload, zmq.NOBLOCK)
+                        self.pusher.send(frame, timeout_ms=100)
                         break
-                    except zmq.Again:
-                        time.sleep(0.002)  # no puller connected or it is behind: wait, keep the frame
+                    except SendTimeout:
+                        continue  # no puller connected, or it is behind: keep the frame, wait
                 self.pushed += 1
         except Exception as error:  # reported by close(); the capture loop and the take carry on
             self.error = error
@@ -196,6 +180,7 @@ class LosslessPusher:
             self._wake.notify_all()
         self._thread.join(drain_s + 1.0)
         left = self.backlog
-        # Linger so frames zmq already queued still leave when a puller is connected.
-        self.socket.close(linger=int(min(drain_s, 2.0) * 1000))
+        # Frames zmq already queued still leave when a puller is connected: give them a moment.
+        self.pusher._sock.close(linger=int(min(drain_s, 2.0) * 1000))
+        self.pusher.close()
         return left

@@ -85,7 +85,3 @@ class FrameStamper:
                         timecode=self.timecode(t_wall_ns, source_index))
         self.next_seq += 1
         return header
-
-    def idle_header(self, t_capture_ns: int, t_wall_ns: int) -> Header:
-        """For heartbeats: repeats the last data seq so a receiver never counts a gap."""
-        return Header(stream=self.stream, seq=self.last_seq, t_capture_ns=t_capture_ns, t_wall_ns=t_wall_ns)
