@@ -12,6 +12,8 @@ from collections import Counter
 
 import click
 
+from capture_node.preprocess import PAPER_OUT_HW
+
 DECODE_CHOICES = ("all", "ends", "none")
 
 
@@ -80,12 +82,20 @@ def summary(actor) -> str:
     val = sum(s.frame_count for s in actor.val_shots)
     mesh = actor.template
     regions = ", ".join(f"{n} {len(i)}" for n, i in mesh.regions.items()) or "none"
+    lines = []
+    crop_aspect = actor.crop.w / actor.crop.h
+    input_aspect = PAPER_OUT_HW[1] / PAPER_OUT_HW[0]
+    if abs(crop_aspect / input_aspect - 1) > 0.05:
+        # Not an error (training and production stretch alike) but usually an unintended crop.
+        lines.append(f"  note: crop aspect {crop_aspect:.3f} (w/h) differs from the {PAPER_OUT_HW[1]}x{PAPER_OUT_HW[0]} input's "
+                     f"{input_aspect:.3f}: the face is stretched {input_aspect / crop_aspect:.2f}x horizontally")
     return "\n".join([
         f"{actor.path}: OK, actor {actor.name!r}",
         f"  {len(actor.shots)} shots: {len(actor.train_shots)} train ({train} frames), {len(actor.val_shots)} val ({val} frames)",
         f"  {total} frames = {total / actor.fps / 60:.2f} min at {actor.fps:g} fps; by kind: {mix}",
         f"  source {actor.source_size[0]}x{actor.source_size[1]} px, crop {actor.crop.as_tuple()} (x, y, w, h)",
         f"  template {mesh.vertex_count} vertices ({int(mesh.mask.sum())} animated), {len(mesh.triangles)} triangles; regions: {regions}",
+        *lines,
     ])
 
 
