@@ -34,7 +34,7 @@ def pca_model(rest: np.ndarray, k: int = 4, seed: int = 0) -> tuple[np.ndarray, 
     """A basis (K, 3V) whose first row is the jaw motion, plus mean (3V,): enough to test pca decoding."""
     rng = np.random.default_rng(seed)
     jaw = (open_jaw(rest, 20.0) - rest).ravel()
-    rows = [jaw / np.linalg.norm(jaw)] + [rng.normal(size=rest.size) * 0.01 for _ in range(k - 1)]
+    rows = [jaw / max(float(np.linalg.norm(jaw)), 1e-6)] + [rng.normal(size=rest.size) * 0.01 for _ in range(k - 1)]
     return np.asarray(rows, np.float32), rest.ravel().astype(np.float32)
 
 

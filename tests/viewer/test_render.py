@@ -126,3 +126,26 @@ def test_orbit_view_stays_valid_at_the_poles():
     view = OrbitView.fit(np.array([[0, 0, 0], [1, 1, 1]], np.float32)).orbited(0, 200)
     assert view.pitch_deg == 89.0
     assert np.isfinite(view.view_matrix()).all()
+
+
+def test_synthetic_face_jaw_open_changes_the_mouth_region_only():
+    from trainer.synth.face import FaceModel
+
+    face = FaceModel(seed=0)
+    weights = np.zeros(len(face.control_names), np.float32)
+    closed = face.evaluate(weights)
+    weights[face.control_names.index("jaw_open")] = 1.0
+    opened = face.evaluate(weights)
+    mouth = face.template.regions["mouth"]
+    with MeshRenderer(face.template.triangles, W, H) as r:
+        view = r.fit(face.template.vertices)
+        a, b = r.render(closed), r.render(opened)
+        drawn = foreground(b)
+        expected = projected_silhouette(opened, face.template.triangles.astype(np.int64), view)
+    changed = np.abs(a.astype(int) - b.astype(int)).max(axis=2) > 25
+    assert changed.sum() > 150
+    rows, cols = np.nonzero(changed)
+    mouth_px = project_to_pixels(closed[mouth], view, W, H)
+    top = mouth_px[:, 1].min() - 4
+    assert np.mean(rows >= top) > 0.95, "a jaw opening changes nothing above the mouth"
+    assert (drawn & expected).sum() / (drawn | expected).sum() > 0.97
