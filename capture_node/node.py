@@ -200,7 +200,7 @@ class CaptureNode:
         raw_shape = first.image.shape if cfg.raw else None
         if cfg.raw and first.image.dtype.itemsize != 1:
             raise CaptureError(f"--raw records 8-bit frames; {cfg.source} delivers {first.image.dtype}")
-        meta = {"source": cfg.source, "crop_origin": self.crop.origin, "timecode_mode": cfg.timecode.mode,
+        meta = {"source": source.source.spec, "crop_origin": self.crop.origin, "timecode_mode": cfg.timecode.mode,
                 "timecode_rate": f"{cfg.timecode.rate[0]}/{cfg.timecode.rate[1]}"}
         take = TakeWriter(cfg.take, crop=self.crop.crop.as_tuple(), source_size=source.size, fps=source.fps,
                           image_hw=self.crop.out_hw, raw_shape=raw_shape, stream=stream,
