@@ -89,11 +89,17 @@ config_option = click.option("--config", type=click.Path(dir_okay=False), callba
 @click.option("--wireframe/--no-wireframe", default=False, help="Start with the wireframe on (key W toggles).")
 @click.option("--yaw", type=float, default=0.0, help="Initial camera yaw, degrees (drag to orbit).")
 @click.option("--pitch", type=float, default=0.0, help="Initial camera pitch, degrees.")
+@click.option("--client-key", type=click.Path(exists=True, dir_okay=False), default=None,
+              help="CURVE: this viewer's secret key file (protocol.curve); needs --solver-key.")
+@click.option("--solver-key", type=click.Path(exists=True, dir_okay=False), default=None,
+              help="CURVE: the solver's public key file (secures --connect and --control).")
+@click.option("--preview-key", type=click.Path(exists=True, dir_okay=False), default=None,
+              help="CURVE: the capture node's public key file (secures --preview).")
 @click.option("--log-level", type=click.Choice(["debug", "info", "warning", "error"]), default="info")
 @click.pass_context
 def main(ctx: click.Context, connect, control, preview, reference, reference_offset, encoding, size,
          window_backend, screenshot, frames, timeout_s, stale_ms, describe_timeout_ms, heat_max_mm,
-         confidence_warn, wireframe, yaw, pitch, log_level):
+         confidence_warn, wireframe, yaw, pitch, client_key, solver_key, preview_key, log_level):
     """Live view of a solver's vertex stream, in a window or headless (--screenshot).
 
     Keys in the window: W wireframe, G ground-truth overlay, H heat map, R reset view, Q quit;
@@ -113,8 +119,9 @@ def main(ctx: click.Context, connect, control, preview, reference, reference_off
             ref = Reference(read_cache(reference), reference_offset)
         except ValueError as error:
             raise click.ClickException(str(error)) from None
+    curve, preview_curve = _curve_clients(client_key, solver_key, preview_key)
     client = StreamClient(connect, control, preview, encoding=encoding, stale_ms=stale_ms,
-                          describe_timeout_ms=describe_timeout_ms)
+                          describe_timeout_ms=describe_timeout_ms, curve=curve, preview_curve=preview_curve)
     try:
         if screenshot:
             shown = run_screenshot(client, screenshot, size, frames, timeout_s, ref, heat_max_mm, confidence_warn,
@@ -128,7 +135,7 @@ def main(ctx: click.Context, connect, control, preview, reference, reference_off
 
         try:
             run_window(client, backend=window_backend, size=size, reference=ref, heat_max_mm=heat_max_mm,
-                       confidence_warn=confidence_warn)
+                       confidence_warn=confidence_warn, wireframe=wireframe, yaw_deg=yaw, pitch_deg=pitch)
         except Exception as error:  # glfw/pyglet raise assorted types when no display exists
             if window_backend == "headless":
                 raise
@@ -138,6 +145,23 @@ def main(ctx: click.Context, connect, control, preview, reference, reference_off
         client.close()
 
 
+def _curve_clients(client_key, solver_key, preview_key):
+    if (solver_key or preview_key) and not client_key:
+        raise click.UsageError("--solver-key / --preview-key need --client-key (this viewer's secret key file)")
+    if client_key and not (solver_key or preview_key):
+        raise click.UsageError("--client-key needs --solver-key and/or --preview-key (the servers' public keys)")
+    if not client_key:
+        return None, None
+    from protocol.curve import CurveClient, CurveError
+
+    try:
+        curve = CurveClient.from_files(client_key, solver_key) if solver_key else None
+        preview_curve = CurveClient.from_files(client_key, preview_key) if preview_key else None
+    except (CurveError, OSError) as error:
+        raise click.ClickException(str(error)) from None
+    return curve, preview_curve
+
+
 def run_screenshot(client, path, size, frames, timeout_s, reference, heat_max_mm, confidence_warn, wireframe,
                    yaw=0.0, pitch=0.0) -> int:
     """Headless live view: tick until `frames` frames were shown or the timeout, then save the picture."""
@@ -145,17 +169,13 @@ def run_screenshot(client, path, size, frames, timeout_s, reference, heat_max_mm
     from viewer.strip import write_png
 
     live = LiveView(client, size[0], size[1], reference=reference, heat_max_mm=heat_max_mm,
-                    confidence_warn=confidence_warn)
+                    confidence_warn=confidence_warn, yaw_deg=yaw, pitch_deg=pitch)
     live.toggles.wireframe = wireframe
-    oriented = False
     try:
         deadline = time.monotonic() + timeout_s
         picture = live.tick(timeout_ms=10)
         while live.frames_shown < frames and time.monotonic() < deadline:
             picture = live.tick(timeout_ms=10)
-            if not oriented and live.view is not None:
-                live.orbit(yaw, pitch)
-                oriented = True
         write_png(path, picture)
         return live.frames_shown
     finally:

@@ -13,7 +13,7 @@ import protocol
 
 class SolverDouble:
     def __init__(self, describe: protocol.DescribeReply, pub_endpoint="tcp://127.0.0.1:*",
-                 control_endpoint="tcp://127.0.0.1:*", answer_describe=True):
+                 control_endpoint="tcp://127.0.0.1:*", answer_describe=True, curve=None):
         self.describe = describe
         self.stream = random.getrandbits(63)
         self.seq = 0
@@ -22,9 +22,13 @@ class SolverDouble:
         self._zctx = zmq.Context.instance()
         self.pub = self._zctx.socket(zmq.PUB)
         self.pub.setsockopt(zmq.LINGER, 0)
-        self.pub.bind(pub_endpoint)
         self.rep = self._zctx.socket(zmq.REP)
         self.rep.setsockopt(zmq.LINGER, 0)
+        self.curve = curve  # a protocol.curve.CurveServer: both sockets then accept only allowed clients
+        if curve is not None:
+            curve.apply(self.pub)
+            curve.apply(self.rep)
+        self.pub.bind(pub_endpoint)
         self.rep.bind(control_endpoint)
         self.pub_endpoint = self.pub.getsockopt_string(zmq.LAST_ENDPOINT)
         self.control_endpoint = self.rep.getsockopt_string(zmq.LAST_ENDPOINT)
@@ -75,3 +79,6 @@ class SolverDouble:
         self._thread.join(timeout=2)
         self.pub.close(linger=0)
         self.rep.close(linger=0)
+        if self.curve is not None:
+            self.curve.release(self.pub)
+            self.curve.release(self.rep)

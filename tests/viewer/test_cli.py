@@ -187,3 +187,29 @@ def test_strip_refuses_a_cache_of_another_topology(tmp_path, mesh):
     assert result.exit_code == 1
     assert "other.npy: 10 vertices per frame, but the mesh has 1280" in result.output
     assert not (tmp_path / "x.png").exists()
+
+
+def test_curve_keys_secure_the_stream_and_a_viewer_without_them_gets_nothing(tmp_path, mesh):
+    from protocol.curve import CurveServer, generate_keypair
+
+    rest, triangles = mesh
+    solver_public, solver_secret = generate_keypair(tmp_path / "keys", "solver")
+    viewer_public, viewer_secret = generate_keypair(tmp_path / "keys", "viewer")
+    _, stranger_secret = generate_keypair(tmp_path / "keys", "stranger")
+    solver = SolverDouble(describe_reply(rest, triangles), curve=CurveServer.from_files(solver_secret, viewer_public))
+    common = ["--connect", solver.pub_endpoint, "--control", solver.control_endpoint, "--size", "160x120",
+              "--frames", "3", "--describe-timeout-ms", "200"]
+    try:
+        with Publishing(solver, rest):
+            allowed = CliRunner().invoke(main, common + ["--screenshot", str(tmp_path / "ok.png"), "--timeout-s", "8",
+                                                         "--client-key", str(viewer_secret),
+                                                         "--solver-key", str(solver_public)])
+            refused = CliRunner().invoke(main, common + ["--screenshot", str(tmp_path / "no.png"),
+                                                         "--timeout-s", "1", "--client-key", str(stranger_secret),
+                                                         "--solver-key", str(solver_public)])
+    finally:
+        solver.close()
+    assert allowed.exit_code == 0, allowed.output
+    assert refused.exit_code == 1 and "status waiting" in refused.output
+    missing = CliRunner().invoke(main, ["--solver-key", str(solver_public), "--screenshot", "x.png"])
+    assert missing.exit_code == 2 and "need --client-key" in missing.output
