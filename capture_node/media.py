@@ -74,6 +74,18 @@ class FrameSource:
             return frame
         raise MediaError(self.path, "frame could not be decoded", index)
 
+    def verify(self, progress=None) -> int:
+        """Decode every frame without keeping it (integrity check); returns the count or raises MediaError.
+
+        progress(n) is called as frames are decoded. Video backends skip the BGR conversion here.
+        """
+        count = 0
+        for _ in self.iter():
+            count += 1
+            if progress is not None:
+                progress(1)
+        return count
+
     def close(self) -> None:
         pass
 
@@ -168,6 +180,17 @@ class OpenCVVideo(FrameSource):
                 raise _truncated(self, index)
             self._next += 1
             yield frame
+
+    def verify(self, progress=None) -> int:
+        self._cap.set(cv2.CAP_PROP_POS_FRAMES, 0)
+        self._next = 0
+        for index in range(self.frame_count):
+            if not self._cap.grab():  # decodes the frame; retrieve() would only add the colour conversion
+                raise _truncated(self, index)
+            self._next += 1
+            if progress is not None:
+                progress(1)
+        return self.frame_count
 
     def close(self):
         if self._cap is not None:

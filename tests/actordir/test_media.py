@@ -84,7 +84,13 @@ def test_truncated_video_names_file_and_frame(tmp_path, backend):
         for _ in src.iter():
             pass
     assert 0 < info.value.frame < 30
+    with pytest.raises(MediaError, match="truncated") as again:
+        src.verify()
+    assert again.value.frame == info.value.frame
     src.close()
+    with open_frames(tmp_path / "v.mkv", backend=backend) as whole:
+        seen = []
+        assert whole.verify(seen.append) == 30 and sum(seen) == 30
 
 
 def test_garbage_and_missing_files(tmp_path):

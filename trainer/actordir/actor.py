@@ -416,13 +416,7 @@ def _check_frames(root, shot_dir, name, found, meta, decode, progress, report) -
             report(rel, f"video is {source.fps:g} fps but actor.toml says fps = {meta['fps']:g}", "fps_mismatch", shot=name, field_name="fps")
         try:
             if decode == "all":
-                decoded = 0
-                for _ in source.iter():
-                    decoded += 1
-                    if progress is not None and decoded % 32 == 0:
-                        progress(32)
-                if progress is not None:
-                    progress(decoded % 32)
+                source.verify(progress)
             elif decode == "ends":
                 source.read(0)
                 source.read(count - 1)
