@@ -225,6 +225,14 @@ def test_cli_check_exit_status_and_report(actor_dir, tmp_path):
     assert bad.exit_code == 1
     assert "2 problem(s)" in bad.output
     assert "actor.toml, field units" in bad.output and "shots/rom_01/, shot rom_01: missing tracked vertices" in bad.output
+    import json
+
+    as_json = runner.invoke(check, [str(actor_dir), "--no-progress", "--json", "-"])
+    assert as_json.exit_code == 1
+    report = json.loads(as_json.output)
+    assert report["ok"] is False
+    assert {(p["code"], p["file"], p["field"]) for p in report["problems"]} == {
+        ("units_missing", "actor.toml", "units"), ("missing_file", "shots/rom_01/", None)}
     config = tmp_path / "check.toml"
     config.write_text('decode = "none"\nprogress = false\n')
     assert runner.invoke(check, [str(actor_dir), "--config", str(config)]).exit_code == 1

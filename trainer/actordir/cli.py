@@ -49,8 +49,10 @@ def _config_option():
 @click.option("--decode", type=click.Choice(DECODE_CHOICES), default="all",
               help="Decode every frame (finds truncation anywhere), only the first and last frame of each shot, or none.")
 @click.option("--progress/--no-progress", default=True, help="Show a progress bar while decoding.")
+@click.option("--json", "json_out", type=click.Path(dir_okay=False, allow_dash=True, path_type=str), default=None,
+              help="Also write the problems as JSON (a list of {file, shot, frame, field, code, message}) to this file, '-' for stdout.")
 @_config_option()
-def check(actor_dir, decode, progress):
+def check(actor_dir, decode, progress, json_out):
     """Validate ACTOR_DIR and report every problem at once (exit status 1 if any)."""
     from tqdm import tqdm
 
@@ -63,6 +65,10 @@ def check(actor_dir, decode, progress):
         problems = check_actor(actor_dir, decode=decode, progress=bar.update)
     finally:
         bar.close()
+    if json_out:
+        _write_json(json_out, actor_dir, problems)
+        if json_out == "-":
+            sys.exit(1 if problems else 0)
     if problems:
         click.echo(f"{actor_dir}: {len(problems)} problem(s):", err=False)
         for problem in problems:
@@ -70,6 +76,21 @@ def check(actor_dir, decode, progress):
         sys.exit(1)
     actor = load_actor(actor_dir, decode="none")
     click.echo(summary(actor))
+
+
+def _write_json(target: str, actor_dir: str, problems) -> None:
+    import dataclasses
+    import json
+
+    text = json.dumps({"actor_dir": actor_dir, "ok": not problems, "problems": [dataclasses.asdict(p) for p in problems]},
+                      indent=1)
+    if target == "-":
+        click.echo(text)
+        return
+    from trainer.actordir.atomic import atomic_write
+
+    with atomic_write(target, "w") as fh:
+        fh.write(text + "\n")
 
 
 def summary(actor) -> str:

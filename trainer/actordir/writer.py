@@ -49,6 +49,8 @@ class ActorWriter:
         self.source_size = (int(source_size[0]), int(source_size[1]))
         self.crop = crop if isinstance(crop, Crop) else Crop.from_sequence(crop)
         self.crop.check_inside(self.source_size)
+        if codec == "h264" and (self.source_size[0] % 2 or self.source_size[1] % 2):
+            raise ValueError(f"codec h264 (4:2:0) needs an even frame size, got {self.source_size}; use codec='ffv1'")
         self.template = template
         self.codec = codec
         self.overwrite = overwrite
