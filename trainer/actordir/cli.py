@@ -37,7 +37,8 @@ def _load_config(ctx: click.Context, _param, value):
     return value
 
 
-def _config_option():
+def config_option():
+    """The project's `--config FILE.toml` option: file values become defaults, explicit flags override."""
     return click.option(
         "--config", type=click.Path(exists=True, dir_okay=False), callback=_load_config, is_eager=True,
         expose_value=False, help="TOML file of option values (keys as option names); flags override it.",
@@ -51,7 +52,7 @@ def _config_option():
 @click.option("--progress/--no-progress", default=True, help="Show a progress bar while decoding.")
 @click.option("--json", "json_out", type=click.Path(dir_okay=False, allow_dash=True, path_type=str), default=None,
               help="Also write the problems as JSON (a list of {file, shot, frame, field, code, message}) to this file, '-' for stdout.")
-@_config_option()
+@config_option()
 def check(actor_dir, decode, progress, json_out):
     """Validate ACTOR_DIR and report every problem at once (exit status 1 if any)."""
     from tqdm import tqdm
@@ -93,6 +94,9 @@ def _write_json(target: str, actor_dir: str, problems) -> None:
         fh.write(text + "\n")
 
 
+_config_option = config_option  # older name, still imported by trainer.synth.cli
+
+
 def summary(actor) -> str:
     frames_by_kind = Counter()
     for shot in actor.shots:
@@ -128,7 +132,7 @@ def summary(actor) -> str:
 @click.option("--input-hw", type=(int, int), default=(240, 320), metavar="ROWS COLS",
               help="Network input size for the preprocessed column.")
 @click.option("--thumb-height", type=click.IntRange(64, 2000), default=320, help="Height of each raw thumbnail (px).")
-@_config_option()
+@config_option()
 def contact_sheet(actor_dir, out_path, per_kind, input_hw, thumb_height):
     """Save a PNG of sample frames per shot kind: raw (crop drawn) beside the preprocessed network input."""
     from trainer.actordir.actor import load_actor
