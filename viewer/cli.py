@@ -89,6 +89,8 @@ config_option = click.option("--config", type=click.Path(dir_okay=False), callba
 @click.option("--wireframe/--no-wireframe", default=False, help="Start with the wireframe on (key W toggles).")
 @click.option("--yaw", type=float, default=0.0, help="Initial camera yaw, degrees (drag to orbit).")
 @click.option("--pitch", type=float, default=0.0, help="Initial camera pitch, degrees.")
+@click.option("--msaa", type=click.Choice(["auto", "0", "2", "4", "8"]), default="auto",
+              help="Antialiasing samples; auto = 4 on a GPU, 0 on a software rasteriser (llvmpipe).")
 @click.option("--client-key", type=click.Path(exists=True, dir_okay=False), default=None,
               help="CURVE: this viewer's secret key file (protocol.curve); needs --solver-key.")
 @click.option("--solver-key", type=click.Path(exists=True, dir_okay=False), default=None,
@@ -99,7 +101,7 @@ config_option = click.option("--config", type=click.Path(dir_okay=False), callba
 @click.pass_context
 def main(ctx: click.Context, connect, control, preview, reference, reference_offset, encoding, size,
          window_backend, screenshot, frames, timeout_s, stale_ms, describe_timeout_ms, heat_max_mm,
-         confidence_warn, wireframe, yaw, pitch, client_key, solver_key, preview_key, log_level):
+         confidence_warn, wireframe, yaw, pitch, msaa, client_key, solver_key, preview_key, log_level):
     """Live view of a solver's vertex stream, in a window or headless (--screenshot).
 
     Keys in the window: W wireframe, G ground-truth overlay, H heat map, R reset view, Q quit;
@@ -125,7 +127,7 @@ def main(ctx: click.Context, connect, control, preview, reference, reference_off
     try:
         if screenshot:
             shown = run_screenshot(client, screenshot, size, frames, timeout_s, ref, heat_max_mm, confidence_warn,
-                                   wireframe, yaw, pitch)
+                                   wireframe, yaw, pitch, _samples(msaa))
             click.echo(f"wrote {screenshot}: {shown} frames shown, status {client.status()}, counts {client.counts}")
             if shown < frames:
                 raise click.ClickException(f"only {shown} of {frames} frames arrived within {timeout_s} s "
@@ -135,7 +137,8 @@ def main(ctx: click.Context, connect, control, preview, reference, reference_off
 
         try:
             run_window(client, backend=window_backend, size=size, reference=ref, heat_max_mm=heat_max_mm,
-                       confidence_warn=confidence_warn, wireframe=wireframe, yaw_deg=yaw, pitch_deg=pitch)
+                       confidence_warn=confidence_warn, wireframe=wireframe, yaw_deg=yaw, pitch_deg=pitch,
+                       samples=_samples(msaa))
         except Exception as error:  # glfw/pyglet raise assorted types when no display exists
             if window_backend == "headless":
                 raise
@@ -143,6 +146,10 @@ def main(ctx: click.Context, connect, control, preview, reference, reference_off
                                        "without a display use --screenshot out.png") from None
     finally:
         client.close()
+
+
+def _samples(msaa: str) -> int | None:
+    return None if msaa == "auto" else int(msaa)
 
 
 def _curve_clients(client_key, solver_key, preview_key):
@@ -163,13 +170,13 @@ def _curve_clients(client_key, solver_key, preview_key):
 
 
 def run_screenshot(client, path, size, frames, timeout_s, reference, heat_max_mm, confidence_warn, wireframe,
-                   yaw=0.0, pitch=0.0) -> int:
+                   yaw=0.0, pitch=0.0, samples=None) -> int:
     """Headless live view: tick until `frames` frames were shown or the timeout, then save the picture."""
     from viewer.live import LiveView
     from viewer.strip import write_png
 
     live = LiveView(client, size[0], size[1], reference=reference, heat_max_mm=heat_max_mm,
-                    confidence_warn=confidence_warn, yaw_deg=yaw, pitch_deg=pitch)
+                    confidence_warn=confidence_warn, yaw_deg=yaw, pitch_deg=pitch, samples=samples)
     live.toggles.wireframe = wireframe
     try:
         deadline = time.monotonic() + timeout_s
@@ -199,8 +206,10 @@ def run_screenshot(client, path, size, frames, timeout_s, reference, heat_max_mm
 @click.option("--turns", type=float, default=1.0, help="Camera revolutions over the turntable video.")
 @click.option("--heat-max-mm", type=click.FloatRange(min=0.01), default=3.0, help="Error that maps to full red.")
 @click.option("--wireframe/--no-wireframe", default=False, help="Draw the wireframe over the shading.")
+@click.option("--msaa", type=click.Choice(["auto", "0", "2", "4", "8"]), default="4",
+              help="Antialiasing samples (review pictures favour quality over speed).")
 def strip_command(cache, mesh_path, out, turntable, reference, frame_count, views, size, fps, turns, heat_max_mm,
-                  wireframe):
+                  wireframe, msaa):
     """Render a point cache to a PNG strip and/or a turntable video (headless, EGL)."""
     from trainer.actordir.mesh import read_obj
     from viewer.render import MeshRenderer
@@ -218,7 +227,7 @@ def strip_command(cache, mesh_path, out, turntable, reference, frame_count, view
                 raise ValueError(f"{reference}: {len(ref)} frames, but {cache} has {len(frames)}")
     except ValueError as error:
         raise click.ClickException(str(error)) from None
-    with MeshRenderer(mesh.triangles, size[0], size[1]) as renderer:
+    with MeshRenderer(mesh.triangles, size[0], size[1], samples=_samples(msaa)) as renderer:
         if out:
             picture = render_strip(renderer, frames, sample_frames(len(frames), frame_count), views, ref, mesh.mask,
                                    heat_max_mm, wireframe)

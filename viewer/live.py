@@ -53,7 +53,7 @@ class LiveView:
     def __init__(self, client: StreamClient, width: int = 640, height: int = 480, *,
                  ctx: moderngl.Context | None = None, reference: Reference | None = None,
                  heat_max_mm: float = 3.0, confidence_warn: float = 1.0, show_preview: bool | None = None,
-                 yaw_deg: float = 0.0, pitch_deg: float = 0.0):
+                 yaw_deg: float = 0.0, pitch_deg: float = 0.0, samples: int | None = None):
         self.client, self.width, self.height = client, width, height
         self.ctx = ctx if ctx is not None else moderngl.create_standalone_context(backend="egl")
         self._owns_ctx = ctx is None
@@ -61,6 +61,7 @@ class LiveView:
         self.show_preview = client.preview_endpoint is not None if show_preview is None else show_preview
         self.toggles = ViewToggles()
         self.start_yaw_deg, self.start_pitch_deg = yaw_deg, pitch_deg
+        self.samples = samples
         self.view: OrbitView | None = None
         self.renderer: MeshRenderer | None = None
         self._generation = 0
@@ -95,7 +96,8 @@ class LiveView:
         if not same_mesh:
             if self.renderer is not None:
                 self.renderer.release()
-            self.renderer = MeshRenderer(describe.triangles, self.width, self.height, ctx=self.ctx)
+            self.renderer = MeshRenderer(describe.triangles, self.width, self.height, ctx=self.ctx,
+                                         samples=self.samples)
             self.view = self.renderer.fit(describe.rest, yaw_deg=self.start_yaw_deg, pitch_deg=self.start_pitch_deg)
             self.last_frame = None  # its vertex count belongs to the old topology
         self._generation = self.client.describe_generation

@@ -21,6 +21,7 @@ WIRE_RGB = (0.05, 0.05, 0.08)
 WIRE_ALPHA = 0.55
 OVERLAY_RGB = (0.15, 0.85, 0.35)
 OVERLAY_ALPHA = 0.35
+SOFTWARE_RASTERISERS = ("llvmpipe", "softpipe", "swrast", "lavapipe")
 
 
 @dataclass(frozen=True)
@@ -189,10 +190,12 @@ class MeshRenderer:
     """Renders one topology at a fixed picture size; create once, call `render` per frame.
 
     `ctx=None` makes a standalone EGL context (headless); pass a window's `ctx` to share it.
+    `samples`: MSAA samples; None = 4 on a GPU, 0 on a software rasteriser (llvmpipe spends most of a
+    frame resolving 4x MSAA: ~15 of 23 ms at 640 x 480 measured here), where live speed matters more.
     """
 
     def __init__(self, triangles: np.ndarray, width: int, height: int, ctx: moderngl.Context | None = None,
-                 samples: int = 4):
+                 samples: int | None = None):
         tris = np.asarray(triangles)
         if tris.ndim != 2 or tris.shape[1] != 3 or len(tris) == 0:
             raise ValueError(f"triangles: expected a non-empty (F, 3) index array, got shape {list(tris.shape)}")
@@ -206,6 +209,11 @@ class MeshRenderer:
         self.width, self.height = int(width), int(height)
         self.ctx = ctx if ctx is not None else moderngl.create_standalone_context(backend="egl")
         self._owns_ctx = ctx is None
+        self._make_current()
+        self._create_objects(tris, samples)
+        self.default_view: OrbitView | None = None
+
+    def _create_objects(self, tris: np.ndarray, samples: int | None) -> None:
         self._surface = self.ctx.program(vertex_shader=_VERTEX_SHADER, fragment_shader=_FRAGMENT_SHADER)
         self._lines = self.ctx.program(vertex_shader=_LINE_VERTEX_SHADER, fragment_shader=_LINE_FRAGMENT_SHADER)
         index = self.ctx.buffer(tris.astype("u4").tobytes())
@@ -227,12 +235,18 @@ class MeshRenderer:
         # Multisampled pixels cannot be read directly: resolve into a single-sample target first.
         self._resolved = (self._fbo if self._samples == 0 else
                           self.ctx.framebuffer(color_attachments=[self.ctx.renderbuffer(size, 4)]))
-        self.default_view: OrbitView | None = None
 
-    def _usable_samples(self, wanted: int) -> int:
+    def _usable_samples(self, wanted: int | None) -> int:
+        if wanted is None:
+            renderer = self.ctx.info.get("GL_RENDERER", "").lower()
+            wanted = 0 if any(name in renderer for name in SOFTWARE_RASTERISERS) else 4
         if wanted <= 1:
             return 0
         return int(min(wanted, self.ctx.max_samples)) if self.ctx.max_samples >= 2 else 0
+
+    @property
+    def samples(self) -> int:
+        return self._samples
 
     @property
     def framebuffer(self) -> moderngl.Framebuffer:
@@ -272,6 +286,17 @@ class MeshRenderer:
         overlay: a second vertex set of the same topology (ground truth) drawn translucent green on top.
         view: defaults to the fitted view (`fit`), else one fitted to these vertices.
         """
+        self._make_current()
+        return self._render(vertices, colors, wireframe, view, overlay, read)
+
+    def _make_current(self) -> None:
+        # Several standalone contexts may live in one process (tests, a strip beside a live view), so ours
+        # is made current before each use. It is left current rather than restored on exit: glcontext's
+        # EGL exit would un-bind a headless window's context that its caller keeps drawing with.
+        # For a window's own (detected) context this is a no-op.
+        self.ctx.__enter__()
+
+    def _render(self, vertices, colors, wireframe, view, overlay, read):
         v = self._check_vertices(vertices, "vertices")
         if view is None:
             view = self.default_view if self.default_view is not None else OrbitView.fit(v)
@@ -322,6 +347,7 @@ class MeshRenderer:
         self._meshes[name][3].render(moderngl.TRIANGLES)
 
     def release(self) -> None:
+        self._make_current()
         for mesh in self._meshes.values():
             for obj in mesh:
                 obj.release()

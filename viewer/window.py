@@ -77,14 +77,14 @@ def open_window(backend: str, size: tuple[int, int], title: str = "facecap viewe
 
 def run_window(client: StreamClient, *, backend: str = "glfw", size: tuple[int, int] = (640, 480),
                reference: Reference | None = None, heat_max_mm: float = 3.0, confidence_warn: float = 1.0,
-               wireframe: bool = False, yaw_deg: float = 0.0, pitch_deg: float = 0.0,
+               wireframe: bool = False, yaw_deg: float = 0.0, pitch_deg: float = 0.0, samples: int | None = None,
                max_frames: int | None = None, timeout_s: float | None = None) -> LiveView:
     """Run until the window closes (or max_frames mesh frames were shown / timeout_s passed, for tests)."""
     mesh_w, mesh_h = size
     window_w = mesh_w + (mesh_w * 3 // 4 + 2 if client.preview_endpoint else 0)
     window = open_window(backend, (window_w, mesh_h))
     live = LiveView(client, mesh_w, mesh_h, ctx=window.ctx, reference=reference, heat_max_mm=heat_max_mm,
-                    confidence_warn=confidence_warn, yaw_deg=yaw_deg, pitch_deg=pitch_deg)
+                    confidence_warn=confidence_warn, yaw_deg=yaw_deg, pitch_deg=pitch_deg, samples=samples)
     live.toggles.wireframe = wireframe
     blitter = PictureBlitter(window.ctx)
     keys = window.keys

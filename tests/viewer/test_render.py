@@ -19,7 +19,7 @@ def mesh():
 @pytest.fixture(scope="module")
 def renderer(mesh):
     rest, triangles = mesh
-    with MeshRenderer(triangles, W, H) as r:
+    with MeshRenderer(triangles, W, H, samples=0) as r:  # no MSAA: pixel-exact coverage rules
         r.fit(rest)
         yield r
 
@@ -43,6 +43,17 @@ def projected_silhouette(vertices, triangles, view) -> np.ndarray:
     return mask.astype(bool)
 
 
+def assert_same_silhouette(drawn: np.ndarray, expected: np.ndarray) -> None:
+    """Equal up to one pixel along the outline (rasterisation rules and antialiasing differ there)."""
+    kernel = np.ones((3, 3), np.uint8)
+    extra = drawn & ~cv2.dilate(expected.astype(np.uint8), kernel).astype(bool)
+    missing = cv2.erode(expected.astype(np.uint8), kernel).astype(bool) & ~drawn
+    assert extra.sum() <= 0.002 * expected.sum(), f"{extra.sum()} drawn pixels outside the projection"
+    assert missing.sum() <= 0.002 * expected.sum(), f"{missing.sum()} projected pixels not drawn"
+    iou = (drawn & expected).sum() / (drawn | expected).sum()
+    assert iou > 0.93, f"silhouette IoU {iou:.3f}"
+
+
 @pytest.mark.parametrize("yaw_deg, pitch_deg, zoom", [(0, 0, 1.0), (35, 15, 1.3), (-60, -20, 0.8)])
 def test_silhouette_matches_projected_vertices(renderer, mesh, yaw_deg, pitch_deg, zoom):
     rest, triangles = mesh
@@ -50,9 +61,7 @@ def test_silhouette_matches_projected_vertices(renderer, mesh, yaw_deg, pitch_de
     picture = renderer.render(rest, view=view)
     assert picture.shape == (H, W, 3) and picture.dtype == np.uint8
     drawn = foreground(picture)
-    expected = projected_silhouette(rest, triangles, view)
-    iou = (drawn & expected).sum() / (drawn | expected).sum()
-    assert iou > 0.97, f"silhouette IoU {iou:.3f}"
+    assert_same_silhouette(drawn, projected_silhouette(rest, triangles, view))
     # Every vertex projects onto drawn pixels (row 0 at the top: a vertical flip would fail here).
     px = np.floor(project_to_pixels(rest, view, W, H)).astype(int)
     inside = (px[:, 0] >= 0) & (px[:, 0] < W) & (px[:, 1] >= 0) & (px[:, 1] < H)
@@ -79,8 +88,15 @@ def test_jaw_open_and_closed_give_different_pictures_where_the_jaw_is(renderer, 
     rows = np.nonzero(changed)[0]
     assert np.mean(rows > hinge_row - 3) > 0.95, "changes must lie below the jaw hinge"
     # The opened mesh's silhouette follows its own projection, so the per-frame upload is really used.
-    drawn, expected = foreground(opened), projected_silhouette(opened_vertices, triangles, renderer.default_view)
-    assert (drawn & expected).sum() / (drawn | expected).sum() > 0.97
+    assert_same_silhouette(foreground(opened), projected_silhouette(opened_vertices, triangles, renderer.default_view))
+
+
+def test_antialiased_silhouette_matches_too(mesh):
+    rest, triangles = mesh
+    with MeshRenderer(triangles, W, H, samples=4) as r:
+        view = r.fit(rest).orbited(20, 10)
+        assert r.samples in (0, 4)
+        assert_same_silhouette(foreground(r.render(rest, view=view)), projected_silhouette(rest, triangles, view))
 
 
 def test_per_frame_normals_change_the_shading(renderer, mesh):
@@ -137,7 +153,7 @@ def test_synthetic_face_jaw_open_changes_the_mouth_region_only():
     weights[face.control_names.index("jaw_open")] = 1.0
     opened = face.evaluate(weights)
     mouth = face.template.regions["mouth"]
-    with MeshRenderer(face.template.triangles, W, H) as r:
+    with MeshRenderer(face.template.triangles, W, H, samples=0) as r:
         view = r.fit(face.template.vertices)
         a, b = r.render(closed), r.render(opened)
         drawn = foreground(b)
@@ -148,4 +164,19 @@ def test_synthetic_face_jaw_open_changes_the_mouth_region_only():
     mouth_px = project_to_pixels(closed[mouth], view, W, H)
     top = mouth_px[:, 1].min() - 4
     assert np.mean(rows >= top) > 0.95, "a jaw opening changes nothing above the mouth"
-    assert (drawn & expected).sum() / (drawn | expected).sum() > 0.97
+    assert_same_silhouette(drawn, expected)
+
+
+def test_two_standalone_renderers_interleave_without_disturbing_each_other(renderer, mesh):
+    rest, _ = mesh
+    first = renderer.render(rest)
+    from trainer.synth.face import FaceModel
+
+    face = FaceModel(seed=0)
+    with MeshRenderer(face.template.triangles, 64, 48, samples=0) as other:
+        other_picture = other.render(face.template.vertices)
+        again = renderer.render(rest)
+        assert foreground(other_picture).mean() > 0.1
+    after = renderer.render(rest)  # the other context is gone now
+    np.testing.assert_array_equal(first, again)
+    np.testing.assert_array_equal(first, after)
