@@ -89,3 +89,33 @@ def test_writer_refuses_bad_input(tmp_path):
 
     with pytest.raises(PreprocessError, match="outside"):
         ActorWriter(tmp_path / "c", "w", 30.0, (40, 30), CROP, tiny_template())
+
+
+def test_encoder_failure_surfaces_and_leaves_no_shot(tmp_path, monkeypatch):
+    from trainer.actordir import writer as writer_module
+
+    def broken(self, frame):
+        raise OSError("No space left on device")
+
+    monkeypatch.setattr(writer_module._CvVideo, "write", broken)
+    writer = _writer(tmp_path / "a")
+    images, vertices = shot_frames(0, 3)
+    with pytest.raises(RuntimeError, match=r"video\.mkv: video encoder failed: No space left"):
+        with writer.add_shot("rom_01", "rom", "train") as shot:
+            for i, v in zip(images, vertices, strict=True):
+                shot.append(i, v)
+    assert list((tmp_path / "a/shots").iterdir()) == []
+
+
+def test_caller_may_reuse_its_frame_buffer(tmp_path):
+    writer = _writer(tmp_path / "a")
+    images, vertices = shot_frames(0, 5)
+    buffer = np.empty_like(images[0])
+    with writer.add_shot("scene_01", "in_character", "val") as shot:
+        for i, v in zip(images, vertices, strict=True):
+            buffer[:] = i  # a renderer that reads back into one array every frame
+            shot.append(buffer, v)
+    from capture_node.media import open_frames
+
+    with open_frames(tmp_path / "a/shots/scene_01/video.mkv") as src:
+        assert all(np.array_equal(a, b) for a, b in zip(src.iter(), images, strict=True))

@@ -11,8 +11,10 @@ existing shot unless asked.
 
 from __future__ import annotations
 
+import queue
 import re
 import shutil
+import threading
 from pathlib import Path
 
 import cv2
@@ -138,8 +140,8 @@ class ShotWriter:
             video = cv2.VideoWriter(str(path), cv2.CAP_FFMPEG, cv2.VideoWriter_fourcc(*"FFV1"), self.actor.fps, (width, height))
             if not video.isOpened():
                 raise RuntimeError(f"{path}: OpenCV could not open an FFV1 writer (needs its FFmpeg backend)")
-            return _CvVideo(video)
-        return _AvVideo(path, self.actor.fps, width, height)
+            return _BackgroundEncoder(_CvVideo(video), path)
+        return _BackgroundEncoder(_AvVideo(path, self.actor.fps, width, height), path)
 
     def append(self, frame_bgr: np.ndarray, vertices: np.ndarray) -> None:
         """One frame: BGR (or gray) uint8 at the actor's source size, and its (V, 3) positions in cm."""
@@ -162,7 +164,7 @@ class ShotWriter:
             raise ValueError(f"shot {self.name}, frame {self.frame_count}: non-finite vertex positions")
         if self._video is None:
             self._video = self._open_video()
-        self._video.write(np.ascontiguousarray(frame))
+        self._video.write(np.array(frame, copy=True, order="C"))  # a copy: callers reuse their buffers
         self._vertices.append(vertices)
         self.frame_count += 1
 
@@ -197,7 +199,7 @@ class ShotWriter:
     def abort(self) -> None:
         """Discard this shot: nothing of it remains under shots/."""
         if self._video is not None:
-            self._video.close()
+            self._video.close(discard=True)
         self._vertices.abandon()
         shutil.rmtree(self.dir, ignore_errors=True)
         self._closed = True
@@ -211,6 +213,56 @@ class ShotWriter:
             self.close()
         else:
             self.abort()
+
+
+class _BackgroundEncoder:
+    """Encodes on a worker thread so rendering (or reading) the next frame overlaps the encoder.
+
+    OpenCV's and PyAV's encoders release the GIL, so this is real parallelism; at 1200x1600 FFV1
+    encoding costs as much as a frame of rendering. The queue is short (memory stays a few frames) and
+    an encoder error is raised on the next write() or at close(), naming the file.
+    """
+
+    QUEUE_FRAMES = 4
+
+    def __init__(self, inner, path):
+        self._inner = inner
+        self._path = path
+        self._queue: queue.Queue = queue.Queue(maxsize=self.QUEUE_FRAMES)
+        self._error: BaseException | None = None
+        self._thread = threading.Thread(target=self._run, name=f"encode-{Path(path).parent.name}", daemon=True)
+        self._thread.start()
+
+    def _run(self):
+        while True:
+            frame = self._queue.get()
+            if frame is None:
+                return
+            if self._error is None:
+                try:
+                    self._inner.write(frame)
+                except BaseException as exc:  # kept and re-raised in the caller's thread
+                    self._error = exc
+
+    def _raise_if_failed(self):
+        if self._error is not None:
+            raise RuntimeError(f"{self._path}: video encoder failed: {self._error}") from self._error
+
+    def write(self, frame):
+        self._raise_if_failed()
+        self._queue.put(frame)
+
+    def close(self, discard: bool = False):
+        if self._thread is None:
+            return
+        if discard:
+            self._error = self._error or RuntimeError("discarded")
+        self._queue.put(None)
+        self._thread.join()
+        self._thread = None
+        self._inner.close()
+        if not discard:
+            self._raise_if_failed()
 
 
 class _CvVideo:
