@@ -105,7 +105,7 @@ def predict(net: ConvFaceNet, images: np.ndarray, device: torch.device, batch_si
     coeffs = np.empty((len(images), net.coeff_count), np.float32)
     starts = range(0, len(images), batch_size)
     for start in tqdm(starts, desc=desc, unit="batch", leave=False, disable=desc is None, dynamic_ncols=True):
-        batch = torch.from_numpy(np.ascontiguousarray(images[start:start + batch_size])[:, None]).to(device)
+        batch = torch.from_numpy(np.array(images[start:start + batch_size])[:, None]).to(device)
         with _autocast(device):
             v, c = net(_to_memory_format(batch, device))
         vertices[start:start + len(batch)] = v.float().cpu().numpy()
