@@ -14,6 +14,8 @@ import numpy as np
 
 from capture_node.preprocess import PAPER_OUT_HW, Crop, PreprocessError, preprocess
 
+CHECK_GAP_PX = 6  # grey gap between the source frame and the network input in check-crop pictures
+
 
 class CropConfigError(ValueError):
     """No usable crop, or crops that contradict each other; the message says which input is wrong."""
@@ -129,16 +131,18 @@ def crop_picture(source_bgr: np.ndarray, crop: Crop, out_hw: tuple[int, int], la
     scale = height / net_input.shape[0]
     right = cv2.resize(cv2.cvtColor(net_input, cv2.COLOR_GRAY2BGR),
                        (max(1, round(net_input.shape[1] * scale)), height), interpolation=cv2.INTER_NEAREST)
-    gap = np.full((height, max(4, height // 60), 3), 40, np.uint8)
-    picture = np.hstack([left, gap, right])
-    font_scale = max(0.4, height / 900)
-    lines = [f"source {image.shape[1]}x{image.shape[0]}  crop x,y,w,h = {crop}",
-             f"network input {out_hw[0]}x{out_hw[1]} gray (shown x{scale:.2f})", label]
-    for i, text in enumerate(t for t in lines if t):
-        y = round((i + 1) * 28 * font_scale) + 4
-        cv2.putText(picture, text, (8, y), cv2.FONT_HERSHEY_SIMPLEX, font_scale, (0, 0, 0), 3, cv2.LINE_AA)
-        cv2.putText(picture, text, (8, y), cv2.FONT_HERSHEY_SIMPLEX, font_scale, (0, 255, 255), 1, cv2.LINE_AA)
-    return picture
+    gap = np.full((height, CHECK_GAP_PX, 3), 40, np.uint8)
+    panels = np.hstack([left, gap, right])
+    # Captions go in a band above the pictures: over the footage they would hide what is being checked.
+    lines = [t for t in (f"source {image.shape[1]}x{image.shape[0]}, crop x,y,w,h = {crop}  |  network input "
+                         f"{out_hw[0]}x{out_hw[1]} gray, shown x{scale:.2f}", label) if t]
+    font_scale = float(np.clip(panels.shape[1] / 1400, 0.4, 1.2))
+    line_px = round(26 * font_scale) + 6
+    band = np.full((line_px * len(lines) + 8, panels.shape[1], 3), 24, np.uint8)
+    for i, text in enumerate(lines):
+        cv2.putText(band, text, (8, line_px * (i + 1)), cv2.FONT_HERSHEY_SIMPLEX, font_scale, (230, 230, 230), 1,
+                    cv2.LINE_AA)
+    return np.vstack([band, panels])
 
 
 def write_png(path, image: np.ndarray) -> None:

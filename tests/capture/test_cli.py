@@ -10,6 +10,7 @@ import pytest
 from click.testing import CliRunner
 
 from capture_node.cli import main
+from capture_node.crop import CHECK_GAP_PX
 from capture_node.preprocess import preprocess
 from capture_node.take import TakeReader
 from capture_node.timing import FrameStamper, TimecodeSettings, parse_rate
@@ -52,14 +53,17 @@ def test_check_crop_with_the_crop_from_a_model(tmp_path):
     assert result.exit_code == 0, result.output
     assert "crop 40,20,240,180" in result.output and "network input 30x40" in result.output
     picture = cv2.imread(str(out))
-    height = SIZE[1]
-    assert picture.shape[0] == height and picture.shape[1] == SIZE[0] + 4 + 320  # source | gap | input x8
-    assert tuple(picture[100, 40]) == (0, 255, 0) and tuple(picture[100, 40 + 239]) == (0, 255, 0)  # rectangle sides
+    band = picture.shape[0] - SIZE[1]  # captions above the pictures
+    assert 0 < band < 100 and picture.shape[1] == SIZE[0] + CHECK_GAP_PX + 320  # source | gap | input x8
+    source_panel = picture[band:, :SIZE[0]]
+    assert tuple(source_panel[100, 40]) == (0, 255, 0) and tuple(source_panel[100, 40 + 239]) == (0, 255, 0)
+    untouched = np.ones(SIZE[::-1], bool)
+    untouched[18:203, 38:283] = False  # the rectangle and its thickness
+    untouched[23:198, 43:278] = True
+    assert np.array_equal(source_panel[untouched], frame_image(3, SIZE)[untouched])
     net = preprocess(frame_image(3, SIZE), (40, 20, 240, 180), (30, 40))
-    right = picture[:, SIZE[0] + 4:, 0]
     shown = cv2.resize(net, (320, 240), interpolation=cv2.INTER_NEAREST)
-    rows = slice(100, 240)  # below the caption text
-    assert np.array_equal(right[rows], shown[rows])
+    assert np.array_equal(picture[band:, SIZE[0] + CHECK_GAP_PX:, 0], shown)
 
 
 def test_model_for_another_camera_mode_is_refused(tmp_path):
