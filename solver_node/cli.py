@@ -32,16 +32,29 @@ def _load_config(ctx: click.Context, _param, value):
     command = ctx.command.name
     flat = {k: v for k, v in data.items() if not isinstance(v, dict)}
     flat.update(data.get(command, {}) if isinstance(data.get(command), dict) else {})
-    known = {p.name for p in ctx.command.params}
+    # Keys are the long option names ("max-batch" or "max_batch"), mapped to the parameter they set.
+    by_option = {}
+    for param in ctx.command.params:
+        if param.name == "config":
+            continue
+        by_option[param.name] = param.name
+        for opt in getattr(param, "opts", []):
+            if opt.startswith("--"):
+                by_option[opt[2:].replace("-", "_")] = param.name
     defaults = {}
     for key, val in flat.items():
-        name = key.replace("-", "_")
-        if name not in known:
-            raise click.BadParameter(f"{path}: unknown key {key!r} for `solver-node {command}`; "
-                                     f"known: {sorted(k.replace('_', '-') for k in known if k != 'config')}")
+        name = by_option.get(key.replace("-", "_"))
+        if name is None:
+            raise click.BadParameter(f"{path}: unknown key {key!r} for `solver-node {command}`; known: "
+                                     f"{sorted(o.replace('_', '-') for o in by_option if o in _long_names(ctx))}")
         defaults[name] = val
     ctx.default_map = {**(ctx.default_map or {}), **defaults}
     return path
+
+
+def _long_names(ctx: click.Context) -> set[str]:
+    return {opt[2:].replace("-", "_") for p in ctx.command.params for opt in getattr(p, "opts", [])
+            if opt.startswith("--") and p.name != "config"}
 
 
 def _common(function):
