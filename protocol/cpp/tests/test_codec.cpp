@@ -516,9 +516,33 @@ void suite_control_timeout() {
             << std::endl;
 }
 
+// Not a ctest suite: decodes every record of a file ([u32 LE length][message bytes], repeated) and
+// prints one line per record, "ok <topic>" or "error <field>", for the differential test in tests/cpp.
+int decode_records(const std::string& path) {
+  const auto data = read_bytes(path);
+  std::size_t offset = 0;
+  while (offset + 4 <= data.size()) {
+    const std::uint32_t n = facecap::detail::read_le<std::uint32_t>(data.data() + offset);
+    offset += 4;
+    if (n > data.size() - offset) {
+      std::cerr << path << ": record at " << offset - 4 << " runs past the end" << std::endl;
+      return 1;
+    }
+    try {
+      const facecap::Message m = facecap::decode(data.data() + offset, n);
+      std::cout << "ok " << facecap::topic_of(m) << "\n";
+    } catch (const facecap::ProtocolError& e) {
+      std::cout << "error " << e.field() << "\n";
+    }
+    offset += n;
+  }
+  return offset == data.size() ? 0 : 1;
+}
+
 }  // namespace
 
 int main(int argc, char** argv) {
+  if (argc == 3 && std::string(argv[1]) == "decode-records") return decode_records(argv[2]);
   const std::map<std::string, std::function<void()>> suites = {
       {"vectors", suite_vectors}, {"requests", suite_requests}, {"prefix", suite_prefix},
       {"half", suite_half},       {"pca", suite_pca},           {"tracker", suite_tracker},
