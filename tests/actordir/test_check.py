@@ -250,3 +250,21 @@ def test_cli_contact_sheet(actor_dir, tmp_path):
     # four kinds, each a labelled row of 96 px thumbnails
     assert sheet.shape[0] >= 4 * 96 and sheet.shape[1] >= 2 * (128 + 128)
     assert sheet.std() > 20  # noise frames are shown, not a blank canvas
+
+
+def test_vertex_notes_find_pops_and_drift(actor_dir):
+    from trainer.actordir.sanity import vertex_notes
+
+    assert vertex_notes(load_actor(actor_dir)) == []
+    v = np.load(actor_dir / "shots/scene_01/vertices.npy").copy()
+    v[5, 17] += np.float32([0, 3.0, 0])  # one vertex pops 3 cm for one frame
+    write_npy(actor_dir / "shots/scene_01/vertices.npy", v)
+    v = np.load(actor_dir / "shots/facs_01/vertices.npy") + np.float32([0, 0, 10.0])  # not stabilised / other origin
+    write_npy(actor_dir / "shots/facs_01/vertices.npy", v)
+    notes = {n.code: n for n in vertex_notes(load_actor(actor_dir))}
+    assert notes.keys() == {"note_pop", "note_drift"}
+    assert (notes["note_pop"].shot, notes["note_pop"].frame) == ("scene_01", 5)
+    assert "2 tracking pop(s)" in notes["note_pop"].message  # into the pop and back out of it
+    assert notes["note_drift"].shot == "facs_01" and "is 10." in notes["note_drift"].message
+    result = CliRunner().invoke(check, [str(actor_dir), "--no-progress"])
+    assert result.exit_code == 0 and "2 note(s)" in result.output

@@ -77,6 +77,13 @@ def check(actor_dir, decode, progress, json_out):
         sys.exit(1)
     actor = load_actor(actor_dir, decode="none")
     click.echo(summary(actor))
+    from trainer.actordir.sanity import vertex_notes
+
+    notes = vertex_notes(actor)
+    if notes:
+        click.echo(f"  {len(notes)} note(s) (legal data, but look before training):")
+        for note in notes:
+            click.echo(f"    - {note}")
 
 
 def _write_json(target: str, actor_dir: str, problems) -> None:
