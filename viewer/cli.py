@@ -87,6 +87,9 @@ config_option = click.option("--config", type=click.Path(dir_okay=False), callba
 @click.option("--confidence-warn", type=float, default=1.0,
               help="Warn when the frame's out-of-distribution score exceeds this (1.0 = calibrated level).")
 @click.option("--wireframe/--no-wireframe", default=False, help="Start with the wireframe on (key W toggles).")
+@click.option("--heat/--no-heat", default=True, help="With --reference: colour the mesh by error (key H).")
+@click.option("--overlay/--no-overlay", default=False,
+              help="With --reference: draw the reference translucent green over the mesh (key G).")
 @click.option("--yaw", type=float, default=0.0, help="Initial camera yaw, degrees (drag to orbit).")
 @click.option("--pitch", type=float, default=0.0, help="Initial camera pitch, degrees.")
 @click.option("--msaa", type=click.Choice(["auto", "0", "2", "4", "8"]), default="auto",
@@ -101,7 +104,7 @@ config_option = click.option("--config", type=click.Path(dir_okay=False), callba
 @click.pass_context
 def main(ctx: click.Context, connect, control, preview, reference, reference_offset, encoding, size,
          window_backend, screenshot, frames, timeout_s, stale_ms, describe_timeout_ms, heat_max_mm,
-         confidence_warn, wireframe, yaw, pitch, msaa, client_key, solver_key, preview_key, log_level):
+         confidence_warn, wireframe, heat, overlay, yaw, pitch, msaa, client_key, solver_key, preview_key, log_level):
     """Live view of a solver's vertex stream, in a window or headless (--screenshot).
 
     Keys in the window: W wireframe, G ground-truth overlay, H heat map, R reset view, Q quit;
@@ -111,7 +114,7 @@ def main(ctx: click.Context, connect, control, preview, reference, reference_off
     if ctx.invoked_subcommand is not None:
         return
     from viewer.client import StreamClient
-    from viewer.live import Reference
+    from viewer.live import Reference, ViewToggles
 
     ref = None
     if reference:
@@ -126,8 +129,9 @@ def main(ctx: click.Context, connect, control, preview, reference, reference_off
                           describe_timeout_ms=describe_timeout_ms, curve=curve, preview_curve=preview_curve)
     try:
         if screenshot:
+            toggles = ViewToggles(wireframe=wireframe, overlay=overlay, heat=heat)
             shown = run_screenshot(client, screenshot, size, frames, timeout_s, ref, heat_max_mm, confidence_warn,
-                                   wireframe, yaw, pitch, _samples(msaa))
+                                   toggles, yaw, pitch, _samples(msaa))
             click.echo(f"wrote {screenshot}: {shown} frames shown, status {client.status()}, counts {client.counts}")
             if shown < frames:
                 raise click.ClickException(f"only {shown} of {frames} frames arrived within {timeout_s} s "
@@ -137,8 +141,8 @@ def main(ctx: click.Context, connect, control, preview, reference, reference_off
 
         try:
             run_window(client, backend=window_backend, size=size, reference=ref, heat_max_mm=heat_max_mm,
-                       confidence_warn=confidence_warn, wireframe=wireframe, yaw_deg=yaw, pitch_deg=pitch,
-                       samples=_samples(msaa))
+                       confidence_warn=confidence_warn, yaw_deg=yaw, pitch_deg=pitch, samples=_samples(msaa),
+                       toggles=ViewToggles(wireframe=wireframe, overlay=overlay, heat=heat))
         except Exception as error:  # glfw/pyglet raise assorted types when no display exists
             if window_backend == "headless":
                 raise
@@ -169,7 +173,7 @@ def _curve_clients(client_key, solver_key, preview_key):
     return curve, preview_curve
 
 
-def run_screenshot(client, path, size, frames, timeout_s, reference, heat_max_mm, confidence_warn, wireframe,
+def run_screenshot(client, path, size, frames, timeout_s, reference, heat_max_mm, confidence_warn, toggles,
                    yaw=0.0, pitch=0.0, samples=None) -> int:
     """Headless live view: tick until `frames` frames were shown or the timeout, then save the picture."""
     from viewer.live import LiveView
@@ -177,7 +181,7 @@ def run_screenshot(client, path, size, frames, timeout_s, reference, heat_max_mm
 
     live = LiveView(client, size[0], size[1], reference=reference, heat_max_mm=heat_max_mm,
                     confidence_warn=confidence_warn, yaw_deg=yaw, pitch_deg=pitch, samples=samples)
-    live.toggles.wireframe = wireframe
+    live.toggles = toggles
     try:
         deadline = time.monotonic() + timeout_s
         picture = live.tick(timeout_ms=10)

@@ -43,8 +43,9 @@ class Reference:
 @dataclass
 class ViewToggles:
     wireframe: bool = False
-    overlay: bool = True  # ground truth drawn translucent (needs a reference)
-    heat: bool = True  # error heat map (needs a reference)
+    # With a reference: the heat map by default; the translucent ground truth mixed with it muddies both.
+    overlay: bool = False
+    heat: bool = True
 
 
 class LiveView:

@@ -16,7 +16,7 @@ import moderngl_window
 import numpy as np
 
 from viewer.client import StreamClient
-from viewer.live import LiveView, Reference
+from viewer.live import LiveView, Reference, ViewToggles
 
 log = logging.getLogger(__name__)
 ORBIT_DEG_PER_PX = 0.4
@@ -77,7 +77,8 @@ def open_window(backend: str, size: tuple[int, int], title: str = "facecap viewe
 
 def run_window(client: StreamClient, *, backend: str = "glfw", size: tuple[int, int] = (640, 480),
                reference: Reference | None = None, heat_max_mm: float = 3.0, confidence_warn: float = 1.0,
-               wireframe: bool = False, yaw_deg: float = 0.0, pitch_deg: float = 0.0, samples: int | None = None,
+               toggles: ViewToggles | None = None, yaw_deg: float = 0.0, pitch_deg: float = 0.0,
+               samples: int | None = None,
                max_frames: int | None = None, timeout_s: float | None = None) -> LiveView:
     """Run until the window closes (or max_frames mesh frames were shown / timeout_s passed, for tests)."""
     mesh_w, mesh_h = size
@@ -85,7 +86,7 @@ def run_window(client: StreamClient, *, backend: str = "glfw", size: tuple[int, 
     window = open_window(backend, (window_w, mesh_h))
     live = LiveView(client, mesh_w, mesh_h, ctx=window.ctx, reference=reference, heat_max_mm=heat_max_mm,
                     confidence_warn=confidence_warn, yaw_deg=yaw_deg, pitch_deg=pitch_deg, samples=samples)
-    live.toggles.wireframe = wireframe
+    live.toggles = toggles or ViewToggles()
     blitter = PictureBlitter(window.ctx)
     keys = window.keys
 

@@ -62,17 +62,24 @@ def mesh_pixels(picture):
 
 def test_screenshot_of_the_live_stream_with_reference_heat_map(tmp_path, mesh):
     rest, triangles = mesh
-    reference = np.stack([open_jaw(rest, 10.0)] * 400)  # source_seq indexes it
+    # source_seq indexes it; 4 mm in front of the stream's mean pose, so the overlay shows all over the face
+    reference = np.stack([open_jaw(rest, 10.0) + np.float32([0, 0, 0.4])] * 400)
     write_npy(tmp_path / "ref.npy", reference)
     solver = SolverDouble(describe_reply(rest, triangles))
-    out = tmp_path / "live.png"
+    out, overlaid = tmp_path / "live.png", tmp_path / "overlay.png"
+    common = ["--connect", solver.pub_endpoint, "--control", solver.control_endpoint, "--frames", "8",
+              "--size", "320x240", "--reference", str(tmp_path / "ref.npy"), "--timeout-s", "10"]
     try:
         with Publishing(solver, rest):
-            result = CliRunner().invoke(main, [
-                "--connect", solver.pub_endpoint, "--control", solver.control_endpoint, "--screenshot", str(out),
-                "--frames", "8", "--size", "320x240", "--reference", str(tmp_path / "ref.npy"), "--timeout-s", "10"])
+            result = CliRunner().invoke(main, common + ["--screenshot", str(out)])
+            overlay_result = CliRunner().invoke(main, common + ["--screenshot", str(overlaid), "--overlay", "--no-heat"])
     finally:
         solver.close()
+    assert overlay_result.exit_code == 0, overlay_result.output
+    green = read_rgb(overlaid)[40:200, 60:250].astype(int)
+    assert ((green[..., 1] > green[..., 0] + 30) & (green[..., 1] > green[..., 2] + 30)).sum() > 200
+    below_hud = read_rgb(overlaid)[150:235, 60:250].astype(int)
+    assert not ((below_hud[..., 0] > 200) & (below_hud[..., 2] < 80)).any()  # no heat colours without --heat
     assert result.exit_code == 0, result.output
     assert "8 frames shown" in result.output and "status connected" in result.output
     picture = read_rgb(out)
