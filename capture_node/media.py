@@ -125,11 +125,13 @@ class ImageSequence(FrameSource):
         file = self.paths[index]
         suffix = file.suffix.lower()
         if suffix in (".jpg", ".jpeg"):
-            # libjpeg decodes a cut-off JPEG with only a warning (grey bottom rows), so check the
-            # end-of-image marker: a truncated copy must fail here, not train silently.
+            # libjpeg decodes a cut-off JPEG with only a warning (grey bottom rows), so look for the
+            # end-of-image marker: a truncated copy must fail here, not train silently. Searched in the
+            # tail, not at the very end, because some cameras append bytes after it; entropy-coded
+            # data never contains FF D9 (byte stuffing), so a cut-off file has none there.
             with open(file, "rb") as fh:
-                fh.seek(max(0, file.stat().st_size - 2))
-                if fh.read(2) != b"\xff\xd9":
+                fh.seek(max(0, file.stat().st_size - 4096))
+                if b"\xff\xd9" not in fh.read():
                     raise MediaError(file, "truncated JPEG (no end-of-image marker)", index)
         image = cv2.imread(str(file), cv2.IMREAD_UNCHANGED)
         if image is None:

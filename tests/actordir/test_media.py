@@ -135,6 +135,8 @@ def test_damaged_images_name_file_and_frame(tmp_path):
     for i, f in enumerate(frames):
         cv2.imwrite(str(tmp_path / f"{i:06d}.jpg"), f)
     data = (tmp_path / "000001.jpg").read_bytes()
+    (tmp_path / "000001.jpg").write_bytes(data + b"\x00" * 64)  # a camera's trailer after the EOI marker is fine
+    assert len(list(ImageSequence(tmp_path).iter())) == 3
     (tmp_path / "000001.jpg").write_bytes(data[: len(data) // 2])
     seq = ImageSequence(tmp_path)
     with pytest.raises(MediaError, match=r"000001\.jpg, frame 1: truncated JPEG"):
