@@ -265,7 +265,8 @@ def _check_actor_toml(root: Path, report) -> dict | None:
         w, h = meta["source_size"]
         report(
             file,
-            f"crop {crop.as_tuple()} reaches ({crop.x + crop.w}, {crop.y + crop.h}), outside the {w}x{h} source frame",
+            f"crop {crop.as_tuple()} (x, y, w, h) reaches ({crop.x + crop.w}, {crop.y + crop.h}), outside the {w}x{h} "
+            f"source frame; expected x + w <= {w} and y + h <= {h}",
             "crop_outside",
             field_name="crop",
         )
