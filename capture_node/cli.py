@@ -139,8 +139,9 @@ def run_command(source, crop, model, actor, out_hw, fps, publish, preview, previ
     def on_frame(counts):
         if bar is not None:
             bar.update(counts.captured - bar.n)
-            if counts.captured % 15 == 0:
-                bar.set_postfix_str(f"pub {counts.published} rec {counts.recorded} push {counts.pushed}", refresh=False)
+            queue = node.take.queue_depth if node.take is not None else 0
+            bar.set_postfix_str(f"pub {counts.published} rec {counts.recorded} push {counts.pushed} "
+                                f"take-queue {queue}", refresh=False)
 
     node = CaptureNode(config, on_event=on_event, on_frame=on_frame)
     stop = threading.Event()
@@ -160,11 +161,11 @@ def run_command(source, crop, model, actor, out_hw, fps, publish, preview, previ
         counts, code = error.counts, 3
         on_event(f"ERROR: {error}")
     except (SourceConfigError, CropConfigError, SourceError, TakeError, OSError) as error:
-        if bar is not None:
-            bar.close()
         raise click.ClickException(str(error)) from None
     finally:
         if bar is not None:
+            final = node.counts
+            bar.set_postfix_str(f"pub {final.published} rec {final.recorded} push {final.pushed}", refresh=False)
             bar.close()
     if counts is not None:
         click.echo(f"capture-node: {counts.line()} in {counts.elapsed_s:.1f} s"

@@ -35,6 +35,10 @@ from protocol import Frame, Header, Timecode
 FORMAT = "facecap-take"
 FORMAT_VERSION = 1
 MANIFEST = "manifest.json"
+# Space held back from the first byte of a take, released when the disk fills, so the final manifest
+# (state "failed", the error, the last segment's count) can still be written on a full disk.
+RESERVE = ".reserve"
+RESERVE_BYTES = 64 * 1024
 SEGMENT_MAGIC = b"FCTAKSEG"
 RECORD_MAGIC = b"FCR1"
 # segment header: magic, version, kind (0 frames, 1 raw), segment index, height, width, channels, payload bytes
@@ -182,7 +186,13 @@ class TakeWriter:
             "segments": {"frames": [], "raw": []},
         }
         self._manifest["segments"] = {k: s.segments for k, s in self._streams.items()}
-        _write_json_atomic(self.dir / MANIFEST, self._manifest)
+        try:
+            with open(self.dir / RESERVE, "wb") as f:
+                f.write(b"\0" * RESERVE_BYTES)
+                os.fsync(f.fileno())
+            _write_json_atomic(self.dir / MANIFEST, self._manifest)
+        except OSError as error:
+            raise TakeError(f"take {self.dir}: cannot start recording: {error}") from None
         self._queue: queue.Queue = queue.Queue()  # unbounded: the disk is the limit, never the network
         self._lock = threading.Condition()
         self._recorded = 0
@@ -286,6 +296,7 @@ class TakeWriter:
             self._manifest["state"] = "closed"
             self._manifest["closed_wall_ns"] = time.time_ns()
             _write_json_atomic(self.dir / MANIFEST, self._manifest)
+            (self.dir / RESERVE).unlink(missing_ok=True)
         except OSError as error:
             self._fail(error)
         finally:
@@ -354,14 +365,13 @@ class TakeWriter:
         self._manifest["error"] = str(problem)
         for s in self._streams.values():
             if s.file is not None:
-                # Keep only whole records in both streams: the manifest counts what the reader will find.
-                s.segments[-1]["frames"] = min(s.frames_in_segment, s.segments[-1]["frames"])
                 try:
                     s.file.close()
                 except OSError:
                     pass
                 s.file = None
         try:
+            (self.dir / RESERVE).unlink(missing_ok=True)
             _write_json_atomic(self.dir / MANIFEST, self._manifest)
         except OSError:
             pass  # no room even for the manifest: the previous one still lists every segment

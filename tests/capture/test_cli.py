@@ -149,3 +149,47 @@ def test_bad_timecode_settings_are_refused():
         TimecodeSettings(mode="start")
     with pytest.raises(Exception, match="drop-frame exists only"):
         TimecodeSettings(mode="start", rate=(25, 1), start="01:00:00;00")
+
+
+def test_crop_from_the_actor_toml(tmp_path):
+    from tests.capture.media import write_actor
+
+    actor = write_actor(tmp_path / "actor", frames=3, size=SIZE, crop=(8, 6, 200, 150), shots=("p1", "p2"))
+    video = write_video(tmp_path / "a.mkv", frames=4, size=SIZE)
+    take = tmp_path / "T"
+    result = CliRunner().invoke(main, ["run", "--source", str(video), "--actor", str(actor / "actor.toml"),
+                                       "--out-hw", "15x20", "--fast", "--take", str(take), "--publish", "",
+                                       "--preview", "", "--no-progress"])
+    assert result.exit_code == 0, result.output
+    reader = TakeReader(take)
+    assert reader.crop == (8, 6, 200, 150) and reader.image_hw == (15, 20)
+    assert reader.manifest["meta"]["crop_origin"] == f"actor {actor}"
+    first = next(iter(reader))
+    assert np.array_equal(first.image, preprocess(frame_image(0, SIZE), (8, 6, 200, 150), (15, 20)))
+
+
+def test_run_into_a_full_disk_exits_with_a_clear_error_and_keeps_the_take(tmp_path):
+    import subprocess
+
+    mount_point = tmp_path / "tiny"
+    mount_point.mkdir()
+    mounted = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=200k", "tmpfs", str(mount_point)],
+                             capture_output=True, text=True)
+    if mounted.returncode != 0:
+        pytest.skip(f"cannot mount a tmpfs here: {mounted.stderr.strip()}")
+    try:
+        video = write_video(tmp_path / "a.mkv", frames=120, size=SIZE)
+        take = mount_point / "T"
+        result = CliRunner().invoke(main, ["run", "--source", str(video), "--crop", "40,20,240,180", "--out-hw",
+                                           "60x80", "--fast", "--take", str(take), "--segment-frames", "10",
+                                           "--publish", "", "--preview", "", "--no-progress"])
+        assert result.exit_code == 3, result.output
+        assert "disk full after" in result.output and "intact" in result.output
+        reader = TakeReader(take)
+        assert reader.state == "failed" and 10 < reader.frame_count < 120
+        frames = list(reader)
+        assert [f.header.seq for f in frames] == list(range(reader.frame_count))
+        assert np.array_equal(frames[-1].image, preprocess(frame_image(len(frames) - 1, SIZE), (40, 20, 240, 180),
+                                                           (60, 80)))
+    finally:
+        subprocess.run(["umount", str(mount_point)], check=False)
