@@ -58,6 +58,11 @@ def rmse_mm(error_mm: np.ndarray, mask: np.ndarray | None) -> float:
     return float(np.sqrt(np.mean(np.square(animated))))
 
 
+def scale_panel(height: int, heat_max_mm: float, width: int = 110) -> np.ndarray:
+    """The heat map's colour scale on its own panel, so it never covers a mesh."""
+    return draw_color_scale(np.full((height, width, 3), PANEL_RGB, np.uint8), heat_max_mm)
+
+
 def render_strip(renderer: MeshRenderer, frames: np.ndarray, indices: list[int], yaws_deg=(0.0,),
                  reference: np.ndarray | None = None, mask: np.ndarray | None = None, heat_max_mm: float = 3.0,
                  wireframe: bool = False, progress: bool = True) -> np.ndarray:
@@ -88,7 +93,7 @@ def render_strip(renderer: MeshRenderer, frames: np.ndarray, indices: list[int],
     gap = np.zeros((2, rows[0].shape[1], 3), np.uint8)
     grid = np.concatenate([part for row in rows for part in (row, gap)][:-1], axis=0)
     if reference is not None:
-        grid = side_by_side(grid, draw_color_scale(np.full((grid.shape[0], 110, 3), PANEL_RGB, np.uint8), heat_max_mm))
+        grid = side_by_side(grid, scale_panel(grid.shape[0], heat_max_mm))
     return grid
 
 
@@ -128,7 +133,7 @@ def write_turntable(path, renderer: MeshRenderer, frames: np.ndarray, fps: float
                     put_lines(solved, [(f"frame {i}  rmse {rmse_mm(error, mask):.2f} mm", TEXT_RGB)])
                     truth_pic = put_lines(renderer.render(truth, wireframe=wireframe, view=view),
                                           [("reference", TEXT_RGB)])
-                    picture = draw_color_scale(side_by_side(solved, truth_pic), heat_max_mm)
+                    picture = side_by_side(solved, truth_pic, scale_panel(solved.shape[0], heat_max_mm))
                 if i == 0:
                     # yuv420p needs even sizes; fixed by the first picture.
                     stream.width, stream.height = picture.shape[1] // 2 * 2, picture.shape[0] // 2 * 2

@@ -180,7 +180,7 @@ def test_strip_and_turntable_from_cache_files(tmp_path, mesh):
     assert (tiles[3][fg3][:, 0].astype(int) - tiles[3][fg3][:, 2] > 100).sum() > 500
     with av.open(str(turntable)) as container:
         frames = [f.to_ndarray(format="rgb24") for f in container.decode(video=0)]
-    assert len(frames) == 12 and frames[0].shape == (150, 242, 3)
+    assert len(frames) == 12 and frames[0].shape == (150, 120 + 2 + 120 + 2 + 110, 3)
     assert np.abs(frames[0].astype(int) - frames[6].astype(int)).mean() > 3  # the camera has turned
     assert not list(tmp_path.glob("*.partial"))
 
