@@ -10,6 +10,7 @@ if(NOT CMAKE_BUILD_TYPE AND NOT CMAKE_CONFIGURATION_TYPES)
   set(CMAKE_BUILD_TYPE Release CACHE STRING "Build type" FORCE)
 endif()
 
+find_package(Threads REQUIRED)
 find_package(PkgConfig REQUIRED)
 pkg_check_modules(ZMQ REQUIRED IMPORTED_TARGET libzmq)
 # msgpack-c ships a CMake package that insists on Boost; the client defines MSGPACK_NO_BOOST and
@@ -24,7 +25,7 @@ add_library(facecap::client ALIAS facecap_client)
 target_include_directories(facecap_client INTERFACE ${CMAKE_CURRENT_SOURCE_DIR}/include)
 target_include_directories(facecap_client SYSTEM INTERFACE ${MSGPACK_INCLUDE_DIR})
 target_compile_definitions(facecap_client INTERFACE MSGPACK_NO_BOOST)
-target_link_libraries(facecap_client INTERFACE PkgConfig::ZMQ)
+target_link_libraries(facecap_client INTERFACE PkgConfig::ZMQ Threads::Threads)
 
 set(FACECAP_WARNINGS -Wall -Wextra -Wpedantic -Wshadow -Wconversion -Wno-sign-conversion)
 

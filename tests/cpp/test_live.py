@@ -194,6 +194,27 @@ def test_lossless_stream_decodes_bit_for_bit(subscribe_exe, tmp_path, encoding):
     assert "first vertex ({:.6f}, {:.6f}, {:.6f}) cm".format(*first) in proc.stdout
 
 
+@pytest.mark.parametrize("encoding", ["f32", "pca"])
+def test_threaded_receiver_decodes_bit_for_bit(subscribe_exe, tmp_path, encoding):
+    """facecap::VertexReceiver (sockets on its own thread, newest frame polled like a game loop)
+    hands over exactly the decoded vertices, newest first, and re-describes when the solver restarts."""
+    model = make_model()
+
+    def schedule(i):
+        return 0x2000 + i // 15, i % 15  # a solver restart every 15 frames
+
+    with Solver(model, encoding, schedule=schedule) as solver:
+        proc, dump = run_client(subscribe_exe, solver, tmp_path, "--lossless", "--threaded", frames=40)
+    assert proc.returncode == 0, proc.stderr
+    records = read_dump(dump)
+    check_records(records, solver, 40)
+    seqs = [seq for seq, _ in records]
+    restarts = sum(b < a for a, b in zip(seqs[:-1], seqs[1:], strict=True))
+    assert restarts >= 1, seqs
+    assert solver.describes >= 1 + restarts, "the receiver describes again after a restart"
+    assert "on a background thread" in proc.stdout and "describe: model cpp-live-test" in proc.stdout
+
+
 def test_pca_matches_the_float32_python_decoder(subscribe_exe, tmp_path):
     """The exact rule and numpy's float32 `mean + coeffs @ basis` (what the Python viewer does) agree
     to float32 rounding noise, so both readers show the same face."""

@@ -30,6 +30,7 @@ struct Args {
   int control_timeout_ms = 1000;
   bool lossless = false;
   bool quiet = false;
+  bool threaded = false;
   std::string dump;
   std::string curve_secret;
   std::string curve_server;
@@ -49,6 +50,8 @@ void usage(std::ostream& out) {
          "  --dump PATH             write each frame: u64 seq, u32 float count, float32 x y z ... (LE)\n"
          "  --curve-secret FILE     our CURVE key pair (NAME.key_secret, ZeroMQ certificate format)\n"
          "  --curve-server FILE     the server's CURVE public key (NAME.key)\n"
+         "  --threaded              receive on a facecap::VertexReceiver thread and poll it like a\n"
+         "                          game loop (newest frame per tick) instead of reading the socket here\n"
          "  --quiet                 no per-second status lines\n"
          "  --help                  this text\n";
 }
@@ -69,6 +72,7 @@ bool parse(int argc, char** argv, Args& a) {
     else if (k == "--control-timeout-ms") a.control_timeout_ms = std::stoi(value());
     else if (k == "--lossless") a.lossless = true;
     else if (k == "--quiet") a.quiet = true;
+    else if (k == "--threaded") a.threaded = true;
     else if (k == "--dump") a.dump = value();
     else if (k == "--curve-secret") a.curve_secret = value();
     else if (k == "--curve-server") a.curve_server = value();
@@ -105,11 +109,87 @@ void dump_frame(std::ofstream& out, std::uint64_t seq, const std::vector<float>&
   }
 }
 
-int run(const Args& a) {
-  facecap::Context ctx;
-  std::optional<facecap::CurveClientKeys> curve;
-  if (!a.curve_secret.empty()) curve = facecap::CurveClientKeys::from_files(a.curve_secret, a.curve_server);
+void print_describe(const facecap::DescribeReply& d) {
+  std::cout << "describe: model " << d.model_id << ", topology " << d.topology_hash << ", " << d.vertex_count() << " vertices, "
+            << d.triangles.shape.at(0) << " triangles, " << d.basis.shape.at(0) << " pca components, units " << d.units
+            << std::endl;
+}
 
+// Frame rate, latency and counters: per-second status lines and the closing summary.
+class Report {
+ public:
+  Report(const Args& a) : args_(a), t_window_(facecap::monotonic_ns()) {
+    if (!a.dump.empty()) {
+      dump_.open(dump_tmp(), std::ios::binary | std::ios::trunc);
+      if (!dump_) throw std::runtime_error(dump_tmp() + ": cannot open for writing");
+    }
+  }
+  long frames() const { return frames_; }
+
+  void frame(const facecap::Header& h, std::int64_t t_publish_ns, std::int64_t t_recv_ns, const std::vector<float>& v) {
+    if (frames_ == 0) {
+      t_first_ = t_recv_ns;
+      std::printf("first frame: seq %llu, stream %016llx, %zu vertices, first vertex (%.6f, %.6f, %.6f) cm\n",
+                  static_cast<unsigned long long>(h.seq), static_cast<unsigned long long>(h.stream), v.size() / 3,
+                  v.size() >= 3 ? v[0] : 0.0f, v.size() >= 3 ? v[1] : 0.0f, v.size() >= 3 ? v[2] : 0.0f);
+      std::fflush(stdout);
+    }
+    t_last_ = t_recv_ns;
+    // Monotonic clocks are comparable only on one host; across hosts these numbers are meaningless.
+    capture_.push_back(t_recv_ns - h.t_capture_ns);
+    publish_.push_back(t_recv_ns - t_publish_ns);
+    if (dump_.is_open()) dump_frame(dump_, h.seq, v);
+    ++frames_;
+  }
+
+  void tick(std::int64_t now, const facecap::StreamStats& s) {
+    if (args_.quiet || now - t_window_ < 1000000000) return;
+    const std::vector<std::int64_t> cap(capture_.begin() + static_cast<std::ptrdiff_t>(window_start_), capture_.end());
+    const std::vector<std::int64_t> pub(publish_.begin() + static_cast<std::ptrdiff_t>(window_start_), publish_.end());
+    line("status:", static_cast<double>(cap.size()) * 1e9 / static_cast<double>(now - t_window_), cap, pub, s);
+    window_start_ = capture_.size();
+    t_window_ = now;
+  }
+
+  void finish(const facecap::StreamStats& s) {
+    if (dump_.is_open()) {
+      dump_.close();
+      if (!dump_) throw std::runtime_error(dump_tmp() + ": write failed");
+      if (std::rename(dump_tmp().c_str(), args_.dump.c_str()) != 0)
+        throw std::runtime_error(args_.dump + ": cannot rename from " + dump_tmp());
+    }
+    const double span_s = frames_ > 1 ? static_cast<double>(t_last_ - t_first_) / 1e9 : 0.0;
+    std::printf("summary: %ld frames, ", frames_);
+    line("", span_s > 0 ? static_cast<double>(frames_ - 1) / span_s : 0.0, capture_, publish_, s);
+  }
+
+ private:
+  std::string dump_tmp() const { return args_.dump + ".partial"; }
+  static void line(const char* label, double fps, const std::vector<std::int64_t>& cap, const std::vector<std::int64_t>& pub,
+                   const facecap::StreamStats& s) {
+    std::printf("%s fps %.1f | latency capture->client p50 %.2f ms p99 %.2f ms, publish->client p50 %.2f ms p99 %.2f ms"
+                " | drops %llu restarts %llu decode errors %llu version mismatches %llu\n",
+                label, fps, percentile_ms(cap, 0.5), percentile_ms(cap, 0.99), percentile_ms(pub, 0.5), percentile_ms(pub, 0.99),
+                static_cast<unsigned long long>(s.sequence_gaps), static_cast<unsigned long long>(s.restarts),
+                static_cast<unsigned long long>(s.decode_errors), static_cast<unsigned long long>(s.version_mismatches));
+    std::fflush(stdout);
+  }
+
+  const Args& args_;
+  std::ofstream dump_;
+  std::vector<std::int64_t> capture_, publish_;
+  std::size_t window_start_ = 0;
+  long frames_ = 0;
+  std::int64_t t_window_, t_first_ = 0, t_last_ = 0;
+};
+
+void no_frames_error(const Args& a, const facecap::StreamStats& s, const std::string& extra) {
+  std::cerr << "error: no vertex frame for " << a.timeout_ms << " ms on " << a.connect
+            << (s.last_error.empty() ? "" : " (last error: " + s.last_error + ")") << extra << std::endl;
+}
+
+// The socket loop on this thread: what an engine plug-in with its own network thread would do.
+int run_direct(const Args& a, const facecap::Context& ctx, const std::optional<facecap::CurveClientKeys>& curve) {
   std::optional<facecap::ControlClient> control;
   std::optional<facecap::PcaBasis> pca;
   std::string described_topology;
@@ -117,9 +197,7 @@ int run(const Args& a) {
     facecap::DescribeReply d = control->describe();
     described_topology = d.topology_hash;
     pca = facecap::PcaBasis::from_describe(d);
-    std::cout << "describe: model " << d.model_id << ", topology " << d.topology_hash << ", " << d.vertex_count()
-              << " vertices, " << d.triangles.shape.at(0) << " triangles, " << pca->components << " pca components, units "
-              << d.units << std::endl;
+    print_describe(d);
   };
   if (!a.control.empty()) {
     facecap::ControlOptions copts;
@@ -134,7 +212,6 @@ int run(const Args& a) {
       std::cerr << "warning: " << e.what() << "; continuing without describe" << std::endl;
     }
   }
-
   facecap::SubscriberOptions sopts;
   sopts.endpoint = a.connect;
   sopts.topics = {"verts/" + a.encoding};
@@ -144,36 +221,16 @@ int run(const Args& a) {
   std::cout << "subscribed to verts/" << a.encoding << " at " << a.connect << (a.lossless ? " (lossless)" : " (latest only)")
             << std::endl;
 
-  std::ofstream dump;
-  const std::string dump_tmp = a.dump + ".partial";
-  if (!a.dump.empty()) {
-    dump.open(dump_tmp, std::ios::binary | std::ios::trunc);
-    if (!dump) throw std::runtime_error(dump_tmp + ": cannot open for writing");
-  }
-
+  Report report(a);
   std::vector<float> vertices;
-  std::vector<std::int64_t> capture_lat, publish_lat, all_capture, all_publish;
-  long frames = 0, window_frames = 0;
-  const std::int64_t t_start = facecap::monotonic_ns();
-  std::int64_t t_window = t_start, t_first = 0, t_last = 0;
-  std::int64_t last_arrival = t_start;
-  auto status = [&](const char* label, double fps, const std::vector<std::int64_t>& cap, const std::vector<std::int64_t>& pub) {
-    const auto& s = sub.stats();
-    std::printf("%s fps %.1f | latency capture->client p50 %.2f ms p99 %.2f ms, publish->client p50 %.2f ms p99 %.2f ms"
-                " | drops %llu restarts %llu decode errors %llu version mismatches %llu\n",
-                label, fps, percentile_ms(cap, 0.5), percentile_ms(cap, 0.99), percentile_ms(pub, 0.5), percentile_ms(pub, 0.99),
-                static_cast<unsigned long long>(s.sequence_gaps), static_cast<unsigned long long>(s.restarts),
-                static_cast<unsigned long long>(s.decode_errors), static_cast<unsigned long long>(s.version_mismatches));
-    std::fflush(stdout);
-  };
-
-  while (!g_stop && (a.frames == 0 || frames < a.frames)) {
+  std::int64_t last_arrival = facecap::monotonic_ns();
+  while (!g_stop && (a.frames == 0 || report.frames() < a.frames)) {
     auto got = sub.recv_timed(100);
     const std::int64_t now = facecap::monotonic_ns();
+    report.tick(now, sub.stats());
     if (!got) {
       if (now - last_arrival > std::int64_t{a.timeout_ms} * 1000000) {
-        std::cerr << "error: no vertex frame for " << a.timeout_ms << " ms on " << a.connect
-                  << (sub.stats().last_error.empty() ? "" : " (last error: " + sub.stats().last_error + ")") << std::endl;
+        no_frames_error(a, sub.stats(), "");
         break;
       }
       continue;
@@ -193,43 +250,61 @@ int run(const Args& a) {
       continue;
     }
     facecap::decode_vertices(*frame, vertices, pca ? &*pca : nullptr);
-    if (frames == 0) {
-      t_first = got->t_recv_ns;
-      std::printf("first frame: seq %llu, stream %016llx, %zu vertices, first vertex (%.6f, %.6f, %.6f) cm\n",
-                  static_cast<unsigned long long>(frame->header.seq), static_cast<unsigned long long>(frame->header.stream),
-                  vertices.size() / 3, vertices.size() >= 3 ? vertices[0] : 0.0f, vertices.size() >= 3 ? vertices[1] : 0.0f,
-                  vertices.size() >= 3 ? vertices[2] : 0.0f);
-      std::fflush(stdout);
-    }
-    t_last = got->t_recv_ns;
-    // Monotonic clocks are comparable only on one host; across hosts these numbers are meaningless.
-    capture_lat.push_back(got->t_recv_ns - frame->header.t_capture_ns);
-    publish_lat.push_back(got->t_recv_ns - frame->t_publish_ns);
-    all_capture.push_back(capture_lat.back());
-    all_publish.push_back(publish_lat.back());
-    if (dump.is_open()) dump_frame(dump, frame->header.seq, vertices);
-    ++frames;
-    ++window_frames;
-    if (!a.quiet && now - t_window >= 1000000000) {
-      status("status:", static_cast<double>(window_frames) * 1e9 / static_cast<double>(now - t_window), capture_lat, publish_lat);
-      capture_lat.clear();
-      publish_lat.clear();
-      window_frames = 0;
-      t_window = now;
-    }
+    report.frame(frame->header, frame->t_publish_ns, got->t_recv_ns, vertices);
   }
+  report.finish(sub.stats());
+  return a.frames > 0 && report.frames() < a.frames ? 1 : 0;
+}
 
-  if (dump.is_open()) {
-    dump.close();
-    if (!dump) throw std::runtime_error(dump_tmp + ": write failed");
-    if (std::rename(dump_tmp.c_str(), a.dump.c_str()) != 0) throw std::runtime_error(a.dump + ": cannot rename from " + dump_tmp);
+// VertexReceiver owns the sockets on its thread; this thread polls like a game loop ticking at 1 kHz.
+int run_threaded(const Args& a, const facecap::Context& ctx, const std::optional<facecap::CurveClientKeys>& curve) {
+  facecap::ReceiverOptions ropts;
+  ropts.stream.endpoint = a.connect;
+  ropts.stream.topics = {"verts/" + a.encoding};
+  ropts.stream.latest_only = !a.lossless;
+  ropts.stream.curve = curve;
+  if (!a.control.empty()) {
+    facecap::ControlOptions copts;
+    copts.endpoint = a.control;
+    copts.timeout_ms = a.control_timeout_ms;
+    copts.curve = curve;
+    ropts.control = copts;
   }
-  const double span_s = frames > 1 ? static_cast<double>(t_last - t_first) / 1e9 : 0.0;
-  const double fps = span_s > 0 ? static_cast<double>(frames - 1) / span_s : 0.0;
-  std::printf("summary: %ld frames, ", frames);
-  status("", fps, all_capture, all_publish);
-  if (a.frames > 0 && frames < a.frames) return 1;
-  return 0;
+  facecap::VertexReceiver receiver(ctx, ropts);
+  std::cout << "receiving verts/" << a.encoding << " at " << a.connect << " on a background thread" << std::endl;
+  Report report(a);
+  facecap::VertexSnapshot snapshot;
+  std::shared_ptr<const facecap::DescribeReply> described;
+  std::int64_t last_arrival = facecap::monotonic_ns();
+  while (!g_stop && (a.frames == 0 || report.frames() < a.frames)) {
+    const std::int64_t now = facecap::monotonic_ns();
+    if (auto d = receiver.description(); d && d != described) {
+      described = d;
+      print_describe(*d);
+    }
+    report.tick(now, receiver.stats());
+    if (!receiver.latest(snapshot)) {
+      if (now - last_arrival > std::int64_t{a.timeout_ms} * 1000000) {
+        const std::string err = receiver.last_error();
+        no_frames_error(a, receiver.stats(), err.empty() ? "" : " (receiver: " + err + ")");
+        break;
+      }
+      std::this_thread::sleep_for(std::chrono::milliseconds(1));
+      continue;
+    }
+    last_arrival = now;
+    report.frame(snapshot.header, snapshot.t_publish_ns, snapshot.t_recv_ns, snapshot.vertices);
+  }
+  receiver.stop();
+  report.finish(receiver.stats());
+  return a.frames > 0 && report.frames() < a.frames ? 1 : 0;
+}
+
+int run(const Args& a) {
+  facecap::Context ctx;
+  std::optional<facecap::CurveClientKeys> curve;
+  if (!a.curve_secret.empty()) curve = facecap::CurveClientKeys::from_files(a.curve_secret, a.curve_server);
+  return a.threaded ? run_threaded(a, ctx, curve) : run_direct(a, ctx, curve);
 }
 
 }  // namespace

@@ -12,11 +12,14 @@
 
 #include <zmq.h>
 
+#include <atomic>
 #include <chrono>
 #include <fstream>
 #include <memory>
+#include <mutex>
 #include <random>
 #include <sstream>
+#include <thread>
 
 #include "facecap/codec.hpp"
 
@@ -480,6 +483,142 @@ class ControlClient {
   std::uint64_t stream_;
   std::uint64_t seq_ = 0;
   int reconnects_ = 0;
+};
+
+// ---- background receiver: the engine-facing entry point -------------------------------------
+
+struct ReceiverOptions {
+  SubscriberOptions stream;               // give it one vertex topic, e.g. {"verts/pca"}
+  std::optional<ControlOptions> control;  // describe: required for pca, gives triangles/rest for any
+  int describe_retry_ms = 1000;           // how often to retry a describe that failed
+};
+
+// The newest decoded frame, as handed to the game thread.
+struct VertexSnapshot {
+  std::vector<float> vertices;  // V*3 floats, x0 y0 z0 x1 ..., cm
+  Header header;
+  std::string model_id;
+  std::string topology_hash;
+  std::int64_t solve_ns = 0;
+  std::int64_t t_publish_ns = 0;
+  std::int64_t t_recv_ns = 0;  // monotonic_ns() when the receiver thread got it
+  std::optional<double> confidence;
+  std::uint64_t number = 0;  // 1, 2, ... per frame this receiver decoded; 0 = nothing yet
+};
+
+// Owns the sockets on its own thread (ZeroMQ sockets must stay on one thread) and keeps only the
+// newest decoded frame; the game/render thread calls latest() once per tick, which never blocks on
+// the network. A restart of the solver or a topology change triggers a fresh describe.
+class VertexReceiver {
+ public:
+  VertexReceiver(const Context& ctx, ReceiverOptions options) : ctx_(ctx), options_(std::move(options)) {
+    thread_ = std::thread([this] { run(); });
+  }
+  VertexReceiver(const VertexReceiver&) = delete;
+  VertexReceiver& operator=(const VertexReceiver&) = delete;
+  ~VertexReceiver() { stop(); }
+
+  void stop() {
+    stop_ = true;
+    if (thread_.joinable()) thread_.join();
+  }
+
+  // Copies the newest frame into `out` if it is newer than what `out` holds (out.number); reuses
+  // out.vertices' capacity, so a steady stream costs no allocation here.
+  bool latest(VertexSnapshot& out) const {
+    std::lock_guard<std::mutex> lock(mutex_);
+    if (front_.number <= out.number) return false;
+    out.vertices.assign(front_.vertices.begin(), front_.vertices.end());
+    out.header = front_.header;
+    out.model_id = front_.model_id;
+    out.topology_hash = front_.topology_hash;
+    out.solve_ns = front_.solve_ns;
+    out.t_publish_ns = front_.t_publish_ns;
+    out.t_recv_ns = front_.t_recv_ns;
+    out.confidence = front_.confidence;
+    out.number = front_.number;
+    return true;
+  }
+  // The last describe reply (mesh triangles, rest pose, basis, mask, regions), or null before one came.
+  std::shared_ptr<const DescribeReply> description() const {
+    std::lock_guard<std::mutex> lock(mutex_);
+    return description_;
+  }
+  StreamStats stats() const {
+    std::lock_guard<std::mutex> lock(mutex_);
+    return stats_;
+  }
+  std::string last_error() const {
+    std::lock_guard<std::mutex> lock(mutex_);
+    return error_;
+  }
+  bool stale() const { return stale_; }
+
+ private:
+  void run() {
+    std::optional<Subscriber> sub;
+    std::optional<ControlClient> control;
+    std::optional<PcaBasis> pca;
+    std::string described_topology;
+    bool need_describe = options_.control.has_value();
+    std::int64_t next_describe_ns = 0;
+    VertexSnapshot back;
+    while (!stop_) {
+      try {
+        if (!sub) sub.emplace(ctx_, options_.stream);
+        if (need_describe && monotonic_ns() >= next_describe_ns) {
+          if (!control) control.emplace(ctx_, *options_.control);
+          next_describe_ns = monotonic_ns() + std::int64_t{options_.describe_retry_ms} * 1000000;
+          auto reply = std::make_shared<DescribeReply>(control->describe());
+          pca = PcaBasis::from_describe(*reply);
+          described_topology = reply->topology_hash;
+          need_describe = false;
+          std::lock_guard<std::mutex> lock(mutex_);
+          description_ = std::move(reply);
+        }
+        auto got = sub->recv_timed(50);
+        stale_ = sub->stale();
+        publish_stats(sub->stats());
+        if (!got) continue;
+        auto* frame = std::get_if<VertexFrame>(&got->message);
+        if (frame == nullptr) continue;
+        if (control && (got->event == StreamEvent::restart || frame->topology_hash != described_topology)) {
+          need_describe = true;  // a restarted solver may serve another model
+          next_describe_ns = 0;
+        }
+        if (frame->encoding == VertexEncoding::pca && (need_describe || !pca)) continue;  // no basis for it yet
+        decode_vertices(*frame, back.vertices, pca ? &*pca : nullptr);
+        back.header = frame->header;
+        back.model_id = std::move(frame->model_id);
+        back.topology_hash = std::move(frame->topology_hash);
+        back.solve_ns = frame->solve_ns;
+        back.t_publish_ns = frame->t_publish_ns;
+        back.t_recv_ns = got->t_recv_ns;
+        back.confidence = frame->confidence;
+        std::lock_guard<std::mutex> lock(mutex_);
+        back.number = front_.number + 1;
+        std::swap(front_, back);
+      } catch (const std::exception& e) {  // timeouts, remote errors, bad describe: keep trying
+        std::lock_guard<std::mutex> lock(mutex_);
+        error_ = e.what();
+      }
+    }
+  }
+  void publish_stats(const StreamStats& s) {
+    std::lock_guard<std::mutex> lock(mutex_);
+    stats_ = s;
+  }
+
+  Context ctx_;
+  ReceiverOptions options_;
+  std::atomic<bool> stop_{false};
+  std::atomic<bool> stale_{true};
+  mutable std::mutex mutex_;
+  VertexSnapshot front_;
+  std::shared_ptr<const DescribeReply> description_;
+  StreamStats stats_;
+  std::string error_;
+  std::thread thread_;
 };
 
 }  // namespace facecap
