@@ -76,7 +76,8 @@ config_option = click.option("--config", type=click.Path(dir_okay=False), callba
               type=click.Choice(["glfw", "pyglet", "headless"]), help="moderngl-window backend for the window.")
 @click.option("--screenshot", type=click.Path(dir_okay=False), default=None,
               help="Headless (EGL): render --frames frames, save this PNG and exit.")
-@click.option("--frames", type=click.IntRange(min=1), default=30, help="Frames to receive before --screenshot.")
+@click.option("--frames", type=click.IntRange(min=1), default=30,
+              help="Frames to show before --screenshot (or a headless --window) ends.")
 @click.option("--timeout-s", type=click.FloatRange(min=0.1), default=10.0,
               help="Give up a --screenshot after this long (the picture is still saved, exit code 1).")
 @click.option("--stale-ms", type=click.IntRange(min=10), default=1000,
@@ -137,17 +138,20 @@ def main(ctx: click.Context, connect, control, preview, reference, reference_off
                 raise click.ClickException(f"only {shown} of {frames} frames arrived within {timeout_s} s "
                                            f"(status {client.status()}; {client.last_error or 'no error'})")
             return
-        from viewer.window import run_window
+        from viewer.window import WindowUnavailable, run_window
 
         try:
-            run_window(client, backend=window_backend, size=size, reference=ref, heat_max_mm=heat_max_mm,
-                       confidence_warn=confidence_warn, yaw_deg=yaw, pitch_deg=pitch, samples=_samples(msaa),
-                       toggles=ViewToggles(wireframe=wireframe, overlay=overlay, heat=heat))
-        except Exception as error:  # glfw/pyglet raise assorted types when no display exists
-            if window_backend == "headless":
-                raise
-            raise click.ClickException(f"cannot open a {window_backend} window ({type(error).__name__}: {error}); "
-                                       "without a display use --screenshot out.png") from None
+            # A headless window has no close button: it stops like a screenshot does (--frames, --timeout-s).
+            limits = {"max_frames": frames, "timeout_s": timeout_s} if window_backend == "headless" else {}
+            live = run_window(client, backend=window_backend, size=size, reference=ref, heat_max_mm=heat_max_mm,
+                              **limits, confidence_warn=confidence_warn, yaw_deg=yaw, pitch_deg=pitch,
+                              samples=_samples(msaa),
+                              toggles=ViewToggles(wireframe=wireframe, overlay=overlay, heat=heat))
+        except WindowUnavailable as error:
+            raise click.ClickException(f"{error}; without a display use --screenshot out.png") from None
+        if window_backend == "headless" and live.frames_shown < frames:
+            raise click.ClickException(f"headless window: only {live.frames_shown} of {frames} frames arrived "
+                                       f"within {timeout_s} s (status {client.status()})")
     finally:
         client.close()
 

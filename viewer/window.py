@@ -66,11 +66,18 @@ class PictureBlitter:
         self.vao.render(moderngl.TRIANGLE_STRIP)
 
 
+class WindowUnavailable(RuntimeError):
+    """No window could be opened (no display, no GL driver for it, backend not installed)."""
+
+
 def open_window(backend: str, size: tuple[int, int], title: str = "facecap viewer"):
     """A moderngl-window window; "headless" gives the same object on an EGL context with no display."""
-    window_cls = moderngl_window.get_local_window_cls(backend)
     kwargs = {"backend": "egl"} if backend == "headless" else {}
-    window = window_cls(title=title, size=size, gl_version=(3, 3), vsync=False, resizable=True, **kwargs)
+    try:
+        window_cls = moderngl_window.get_local_window_cls(backend)
+        window = window_cls(title=title, size=size, gl_version=(3, 3), vsync=False, resizable=True, **kwargs)
+    except Exception as error:  # glfw/pyglet raise assorted types (ValueError, ImportError, ...) here
+        raise WindowUnavailable(f"cannot open a {backend} window ({type(error).__name__}: {error})") from error
     moderngl_window.activate_context(window=window)
     return window
 

@@ -220,3 +220,20 @@ def test_curve_keys_secure_the_stream_and_a_viewer_without_them_gets_nothing(tmp
     assert refused.exit_code == 1 and "status waiting" in refused.output
     missing = CliRunner().invoke(main, ["--solver-key", str(solver_public), "--screenshot", "x.png"])
     assert missing.exit_code == 2 and "need --client-key" in missing.output
+
+
+def test_the_window_command_runs_on_the_headless_backend_and_explains_a_missing_display(mesh, monkeypatch):
+    rest, triangles = mesh
+    solver = SolverDouble(describe_reply(rest, triangles))
+    try:
+        with Publishing(solver, rest):
+            result = CliRunner().invoke(main, ["--connect", solver.pub_endpoint, "--control", solver.control_endpoint,
+                                               "--window", "headless", "--frames", "5", "--size", "160x120"])
+    finally:
+        solver.close()
+    assert result.exit_code == 0, result.output
+    monkeypatch.delenv("DISPLAY", raising=False)
+    monkeypatch.delenv("WAYLAND_DISPLAY", raising=False)
+    no_display = CliRunner().invoke(main, ["--connect", "tcp://127.0.0.1:5794", "--control", "tcp://127.0.0.1:5795",
+                                           "--window", "glfw"])
+    assert no_display.exit_code == 1 and "use --screenshot" in no_display.output
