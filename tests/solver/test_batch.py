@@ -150,3 +150,21 @@ def test_batch_resumes_after_kill(tiny_model, model, tmp_path):
     assert reference[0].frames == 900
     np.testing.assert_array_equal(np.asarray(pc2), np.asarray(read_pc2(tmp_path / "reference" / "long.pc2")))
     np.testing.assert_array_equal(np.asarray(read_npy(out / "long.npy")), np.asarray(pc2))
+
+
+def test_batch_solves_a_recorded_take(model, tmp_path):
+    """A capture take holds preprocessed frames (and raw ones): solved through TakeReader, in order."""
+    from capture_node.take import TakeWriter
+
+    source = face_like_frames(30, model.card.source_size, seed=5)
+    images = np.stack([preprocess(f, model.card.crop, model.input_hw) for f in source])
+    take_dir = tmp_path / "takes" / "T001"
+    writer = TakeWriter(take_dir, crop=model.card.crop, source_size=model.card.source_size, fps=30.0,
+                        image_hw=model.input_hw, raw_shape=source.shape[1:], frames_per_segment=8)
+    for seq, (image, raw) in enumerate(zip(images, source, strict=True)):
+        writer.write(make_frame(seq, image), raw=raw)
+    writer.close()
+    result = solve_inputs(model, [take_dir], tmp_path / "out", batch_size=4, formats=["npy"], progress=False)
+    assert result[0].frames == 30
+    assert not (tmp_path / "out" / "T001.pc2").exists()  # pc2 not asked for: only the journal, then removed
+    np.testing.assert_allclose(read_npy(tmp_path / "out" / "T001.npy"), model.solve(images)[0], atol=1e-5)
