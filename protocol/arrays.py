@@ -25,7 +25,10 @@ MAX_ARRAY_BYTES = 64 * 1024 * 1024
 
 
 def wire_dtype_name(dtype) -> str:
-    dt = np.dtype(dtype).newbyteorder("<") if np.dtype(dtype).itemsize > 1 else np.dtype(dtype)
+    dt = np.dtype(dtype)
+    if dt in _NAME_OF and dt.byteorder in "=<|":  # the usual case, without newbyteorder's cost (~5 us)
+        return _NAME_OF[dt]
+    dt = dt.newbyteorder("<") if dt.itemsize > 1 else dt
     try:
         return _NAME_OF[dt]
     except KeyError:

@@ -12,6 +12,7 @@ and is written mode 0600. This module must never log or print a secret key.
 
 import os
 import threading
+import time
 import uuid
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -107,8 +108,7 @@ class _Authenticators:
         with self._lock:
             auth, count = self._by_context.get(id(context), (None, 0))
             if auth is None:
-                auth = ThreadAuthenticator(context)
-                auth.start()
+                auth = _start_authenticator(context)
             auth.configure_curve_callback(domain=domain, credentials_provider=_AllowList(allowed))
             self._by_context[id(context)] = (auth, count + 1)
 
@@ -123,6 +123,23 @@ class _Authenticators:
                 del self._by_context[id(context)]
             else:
                 self._by_context[id(context)] = (auth, count - 1)
+
+
+def _start_authenticator(context: zmq.Context, wait_s: float = 2.0) -> ThreadAuthenticator:
+    # A just-stopped authenticator's inproc ZAP endpoint is released asynchronously by libzmq's
+    # reaper; binding a new one at once can fail with EADDRINUSE for a few milliseconds.
+    deadline = time.monotonic() + wait_s
+    while True:
+        auth = ThreadAuthenticator(context)
+        try:
+            auth.start()
+            return auth
+        except zmq.ZMQError as error:
+            if error.errno != zmq.EADDRINUSE or time.monotonic() > deadline:
+                raise
+            if auth.zap_socket is not None:
+                auth.zap_socket.close(0)
+            time.sleep(0.005)
 
 
 _AUTHENTICATORS = _Authenticators()

@@ -203,9 +203,11 @@ class _Receiving(_Closing):
     def _recv_decoded(self, timeout_ms: int | None) -> tuple[Message, bytes, int] | None:
         """Next message to deliver with its raw bytes and receive time (monotonic ns), or None at the timeout."""
         deadline = None if timeout_ms is None else time.monotonic() + timeout_ms / 1000
-        poller = zmq.Poller()
-        for sock in self._socks:
-            poller.register(sock, zmq.POLLIN)
+        poller = getattr(self, "_poller", None)
+        if poller is None:
+            poller = self._poller = zmq.Poller()
+            for sock in self._socks:
+                poller.register(sock, zmq.POLLIN)
         while True:
             wait_ms = None if deadline is None else max(0, round((deadline - time.monotonic()) * 1000))
             ready = dict(poller.poll(wait_ms))
