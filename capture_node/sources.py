@@ -187,14 +187,19 @@ class FileSource(Source):
         self._frames = None
         self._index = 0
 
-    def open(self, resume_from: int = 0) -> "FileSource":
+    def _open_media(self):
         from capture_node.media import open_frames
 
-        if not any(ch in str(self.path) for ch in "*?[") and str(self.path) and not os.path.exists(self.path):
+        if not any(ch in str(self.path) for ch in "*?[") and not os.path.exists(self.path):
             raise SourceError(f"{self.path}: no such file or directory")
+        return open_frames(self.path, fps=self.fps_override)
+
+    def open(self, resume_from: int = 0) -> "FileSource":
         try:
-            self._media = open_frames(self.path, fps=self.fps_override)
+            self._media = self._open_media()
         except (OSError, ValueError, RuntimeError) as error:
+            if isinstance(error, SourceError | SourceConfigError):
+                raise
             raise SourceError(f"{self.path}: cannot open: {error}") from error
         self._size = tuple(self._media.size)
         self._fps = float(self.fps_override or self._media.fps or 30.0)
@@ -261,21 +266,13 @@ class SynthShotSource(FileSource):
         self.spec = f"synth:{actor_dir}:{chosen.name}"
         self.crop_hint = actor.crop
 
-    def open(self, resume_from: int = 0) -> "SynthShotSource":
-        self._media = self.shot.open_frames()
-        self._size = tuple(self._media.size)
-        if tuple(self._size) != tuple(self.actor.source_size):
-            raise SourceConfigError(f"{self.spec}: video is {self._size}, actor.toml says source_size "
+    def _open_media(self):
+        media = self.shot.open_frames()
+        if tuple(media.size) != tuple(self.actor.source_size):
+            media.close()
+            raise SourceConfigError(f"{self.spec}: video is {tuple(media.size)}, actor.toml says source_size "
                                     f"{tuple(self.actor.source_size)}")
-        self._fps = float(self.fps_override)
-        self._frames = iter(self._media.iter())
-        self._index = 0
-        self._pacer = Pacer(self._fps, self.realtime)
-        for _ in range(resume_from):
-            if next(self._frames, None) is None:
-                break
-            self._index += 1
-        return self
+        return media
 
 
 # --- depthai OAK cameras -------------------------------------------------------------------------

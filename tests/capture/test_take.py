@@ -201,3 +201,66 @@ def test_kill_9_mid_take_then_read_it_back(tmp_path):
     for frame in frames:
         expected = preprocess(frame_image(frame.header.seq, (160, 120)), (16, 12, 128, 96), (24, 32))
         assert np.array_equal(frame.image, expected), f"frame {frame.header.seq} differs from its source"
+
+
+def test_ctrl_c_closes_the_take_cleanly(tmp_path):
+    """SIGINT (the operator stopping a take) ends the run with every captured frame recorded and closed."""
+    video = write_video(tmp_path / "clip.mkv", frames=200, size=(160, 120))
+    take_dir = tmp_path / "T"
+    command = [sys.executable, "-m", "capture_node.cli", "run", "--source", str(video), "--crop", "16,12,128,96",
+               "--out-hw", "24x32", "--take", str(take_dir), "--raw", "--realtime", "--publish", "",
+               "--preview", "", "--no-progress"]
+    process = subprocess.Popen(command, cwd=Path(__file__).resolve().parents[2], stdout=subprocess.PIPE,
+                               stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline and process.poll() is None:
+            try:
+                if TakeReader(take_dir).frame_count >= 10:
+                    break
+            except TakeError:
+                pass
+            time.sleep(0.05)
+        process.send_signal(signal.SIGINT)
+        out, err = process.communicate(timeout=20)
+    finally:
+        if process.poll() is None:
+            process.kill()
+            process.wait()
+    assert process.returncode == 0, err
+    reader = TakeReader(take_dir)
+    assert reader.state == "closed" and reader.problems == [] and 10 <= reader.frame_count < 200
+    assert f"captured {reader.frame_count}, published 0, recorded {reader.frame_count}" in out
+    for (header, raw), frame in zip(reader.iter_raw(), reader, strict=True):
+        assert header.seq == frame.header.seq
+        assert np.array_equal(raw, frame_image(header.seq, (160, 120)))  # FFV1 + raw record: bit-exact source
+        assert np.array_equal(frame.image, preprocess(raw, (16, 12, 128, 96), (24, 32)))
+
+
+def test_take_md_layout_reads_a_record_without_the_reader(tmp_path):
+    """capture_node/TAKE.md's byte offsets, applied by hand, decode what TakeWriter wrote."""
+    import struct
+    import zlib
+
+    writer = new_writer(tmp_path / "T", frames_per_segment=4)
+    frames = [make_frame(i) for i in range(6)]
+    for frame in frames:
+        writer.write(frame, source_index=frame.header.seq + 50)
+    writer.close()
+    manifest = json.loads((tmp_path / "T" / MANIFEST).read_text())
+    index = 5
+    payload = HW[0] * HW[1]
+    segment = (tmp_path / "T" / f"frames-{index // 4:06d}.seg").read_bytes()
+    assert segment[:8] == b"FCTAKSEG" and struct.unpack_from("<HHIIIII", segment, 8) == (1, 0, 1, 24, 32, 1, payload)
+    offset = 64 + (index % manifest["frames_per_segment"]) * (64 + payload)
+    record = segment[offset:offset + 64 + payload]
+    assert record[:4] == b"FCR1" and struct.unpack_from("<I", record, 4)[0] == payload
+    seq, t_cap, t_wall, source_index = struct.unpack_from("<QqqQ", record, 8)
+    hours, minutes, seconds, tc_frames = record[40:44]
+    num, den = struct.unpack_from("<II", record, 44)
+    drop, has_tc = record[52], record[53]
+    assert struct.unpack_from("<I", record, 60)[0] == zlib.crc32(record[64:], zlib.crc32(record[:60]))
+    original = frames[index]
+    assert (seq, t_cap, t_wall, source_index) == (5, original.header.t_capture_ns, original.header.t_wall_ns, 55)
+    assert Timecode(hours, minutes, seconds, tc_frames, num, den, bool(drop)) == original.header.timecode and has_tc
+    assert np.array_equal(np.frombuffer(record[64:], np.uint8).reshape(HW), original.image)
