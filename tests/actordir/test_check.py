@@ -19,6 +19,17 @@ def pristine(tmp_path_factory):
 
 @pytest.fixture
 def actor_dir(pristine, tmp_path):
+    """A copy without the writer's checksums (as most studio exports come), so tests can edit files."""
+    target = tmp_path / "tiny"
+    shutil.copytree(pristine, target)
+    for shot_toml in target.glob("shots/*/shot.toml"):
+        text = shot_toml.read_text()
+        shot_toml.write_text(text[: text.index("[sha256]")])
+    return target
+
+
+@pytest.fixture
+def checksummed_actor_dir(pristine, tmp_path):
     target = tmp_path / "tiny"
     shutil.copytree(pristine, target)
     return target
@@ -268,3 +279,20 @@ def test_vertex_notes_find_pops_and_drift(actor_dir):
     assert notes["note_drift"].shot == "facs_01" and "is 10." in notes["note_drift"].message
     result = CliRunner().invoke(check, [str(actor_dir), "--no-progress"])
     assert result.exit_code == 0 and "2 note(s)" in result.output
+
+
+def test_checksums_catch_damage_that_decoders_accept(checksummed_actor_dir):
+    import tomllib
+
+    actor_dir = checksummed_actor_dir
+    assert check_actor(actor_dir) == []
+    shot_toml = tomllib.loads((actor_dir / "shots/scene_01/shot.toml").read_text())
+    assert set(shot_toml["sha256"]) == {"video.mkv", "vertices.npy"}
+    video = actor_dir / "shots/scene_01/video.mkv"
+    data = bytearray(video.read_bytes())
+    data[len(data) // 2] ^= 0xFF  # one flipped byte inside the coded frames
+    video.write_bytes(bytes(data))
+    problems = check_actor(actor_dir)
+    assert [(p.code, p.file, p.field) for p in problems] == [
+        ("checksum_mismatch", "shots/scene_01/video.mkv", "sha256.video.mkv")]
+    assert check_actor(actor_dir, decode="ends") == []  # hashing is part of the thorough check only

@@ -215,5 +215,5 @@ def test_failed_write_leaves_no_final_file(tmp_path):
 
 def test_toml_writer_round_trips():
     data = {"name": 'odd "quoted"\\ name\n\tÄ', "fps": 29.97, "n": 3, "ok": True, "crop": [1, 2, 3, 4],
-            "t": {"x": [0.1, 1e-30], "empty": []}}
+            "t": {"x": [0.1, 1e-30], "empty": []}, "sha256": {"video.mkv": "ab" * 32, "frames/000001.png": "00" * 32}}
     assert tomllib.loads(dumps(data)) == data

@@ -17,7 +17,7 @@ import numpy as np
 
 from capture_node.media import IMAGE_SUFFIXES, FrameSource, MediaError, open_frames
 from capture_node.preprocess import Crop, PreprocessError
-from trainer.actordir.atomic import PARTIAL_SUFFIX
+from trainer.actordir.atomic import PARTIAL_SUFFIX, sha256_file
 from trainer.actordir.errors import ActorDirError, Problem
 from trainer.actordir.mesh import (
     Mesh,
@@ -370,6 +370,8 @@ def _check_shot(root, shot_dir: Path, meta, vertex_count, decode, progress, repo
             frame=min(frame_count, vert_count),
         )
         bad = True
+    if data is not None and "sha256" in data and decode == "all":
+        _check_checksums(root, shot_dir, name, data["sha256"], report)
     if declared_count is not None and frame_count is not None and frame_count != declared_count:
         report(
             toml_rel,
@@ -382,6 +384,26 @@ def _check_shot(root, shot_dir: Path, meta, vertex_count, decode, progress, repo
     if bad:
         return None
     return Shot(name, kind, split, shot_dir, frames_found[0], vertex_found[0], frame_count, meta.get("fps") or 0.0, notes)
+
+
+def _check_checksums(root, shot_dir: Path, name, table, report) -> None:
+    toml_rel = _rel(root, shot_dir / "shot.toml")
+    if not isinstance(table, dict):
+        report(toml_rel, "expected a table of file name = hex SHA-256", "bad_field", shot=name, field_name="sha256")
+        return
+    inside = shot_dir.resolve()
+    for file_name, expected in table.items():
+        path = (shot_dir / file_name).resolve()
+        if inside not in path.parents or not isinstance(expected, str) or not re.fullmatch(r"[0-9a-f]{64}", expected):
+            report(toml_rel, f"entry {file_name!r}: expected a file inside the shot and 64 hex digits", "bad_field",
+                   shot=name, field_name=f"sha256.{file_name}")
+            continue
+        if not path.is_file():
+            continue  # reported as a missing file by the frames/vertices checks if it matters
+        if sha256_file(path) != expected:
+            report(_rel(root, shot_dir / file_name), "SHA-256 differs from shot.toml: the file changed or was damaged "
+                   "after export (bit rot, a bad copy); re-copy it from the source", "checksum_mismatch",
+                   shot=name, field_name=f"sha256.{file_name}")
 
 
 def _check_frames(root, shot_dir, name, found, meta, decode, progress, report) -> int | None:

@@ -8,9 +8,12 @@ never write anything tomllib cannot read back to equal values.
 from __future__ import annotations
 
 import math
+import re
 import tomllib
 
 from trainer.actordir.atomic import atomic_write
+
+_BARE_KEY = re.compile(r"[A-Za-z0-9_-]+")
 
 
 def _value(value) -> str:
@@ -35,6 +38,11 @@ def _value(value) -> str:
     raise TypeError(f"cannot write {type(value).__name__} to TOML")
 
 
+def _key(key: str) -> str:
+    # Bare keys are only letters, digits, "_" and "-"; anything else (file names: "video.mkv") is quoted.
+    return key if _BARE_KEY.fullmatch(key) else _value(key)
+
+
 def dumps(data: dict) -> str:
     """Top-level keys first, then one [table] per nested dict (one level deep, as our files need)."""
     lines = []
@@ -43,15 +51,15 @@ def dumps(data: dict) -> str:
         if isinstance(value, dict):
             tables.append((key, value))
         else:
-            lines.append(f"{key} = {_value(value)}")
+            lines.append(f"{_key(key)} = {_value(value)}")
     for name, table in tables:
         if lines:
             lines.append("")
-        lines.append(f"[{name}]")
+        lines.append(f"[{_key(name)}]")
         for key, value in table.items():
             if isinstance(value, dict):
                 raise TypeError(f"TOML writer supports one table level; [{name}].{key} is a table")
-            lines.append(f"{key} = {_value(value)}")
+            lines.append(f"{_key(key)} = {_value(value)}")
     return "\n".join(lines) + "\n"
 
 

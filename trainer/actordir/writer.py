@@ -23,7 +23,7 @@ import numpy as np
 from capture_node.media import MediaError, open_frames
 from capture_node.preprocess import Crop
 from trainer.actordir.actor import REQUIRED_UNITS, SHOT_KINDS, SPLITS
-from trainer.actordir.atomic import commit, fsync_dir, partial_path
+from trainer.actordir.atomic import commit, fsync_dir, partial_path, sha256_file
 from trainer.actordir.mesh import Mesh, write_obj
 from trainer.actordir.pointcache import NpyStreamWriter
 from trainer.actordir.tomlio import write_toml
@@ -177,12 +177,17 @@ class ShotWriter:
         try:
             self._video.close()
             self._vertices.close()
+            video_path = self.dir / CODECS[self.actor.codec]
+            # Checksums of the bytes as they lie on disk: video decoders return damaged FFV1/H.264 data
+            # without any error (measured: a flipped byte silently changes every later frame), so
+            # `trainer check` compares these to find bit rot and bad copies.
+            checksums = {p.name: sha256_file(p) for p in (video_path, self.dir / "vertices.npy")}
             write_toml(
                 self.dir / "shot.toml",
-                {"kind": self.kind, "split": self.split, "frame_count": self.frame_count, "notes": self.notes},
+                {"kind": self.kind, "split": self.split, "frame_count": self.frame_count, "notes": self.notes,
+                 "sha256": checksums},
                 "facecap shot (trainer/ACTOR_DIR.md)",
             )
-            video_path = self.dir / CODECS[self.actor.codec]
             with open_frames(video_path) as check:  # the encoder must have produced every frame
                 if check.frame_count != self.frame_count:
                     raise MediaError(video_path, f"encoder wrote {check.frame_count} frames, expected {self.frame_count}")
