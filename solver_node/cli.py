@@ -89,6 +89,28 @@ def _open_model(model_path, int8_path, provider, threads, spin, expect_topology)
         raise click.ClickException(str(error)) from None
 
 
+def _curve_configs(secret, clients, frames_server_key, frames_bind):
+    """(server config for the sockets we bind, config for the frame socket), or (None, None) without CURVE."""
+    if secret is None:
+        if clients or frames_server_key:
+            raise click.UsageError("--curve-clients / --frames-server-key need --curve-secret")
+        return None, None
+    from protocol.curve import CurveClient, CurveError, CurveServer
+
+    if not clients:
+        raise click.UsageError("--curve-secret needs --curve-clients (who may connect to the vertex and control "
+                               "sockets)")
+    if not frames_bind and not frames_server_key:
+        raise click.UsageError("--curve-secret needs --frames-server-key (the capture node's public key) unless "
+                               "--frames-bind")
+    try:
+        server = CurveServer.from_files(secret, clients)
+        frames_curve = server if frames_bind else CurveClient.from_files(secret, frames_server_key)
+    except CurveError as error:
+        raise click.ClickException(str(error)) from None
+    return server, frames_curve
+
+
 def _setup_logging(level: str):
     logging.basicConfig(level=level.upper(), stream=sys.stderr,
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
@@ -115,8 +137,16 @@ def main():
               help="Lossless mode: solve up to this many queued frames per run.")
 @click.option("--heartbeat-s", type=click.FloatRange(0.05, 60), default=1.0,
               help="Heartbeat interval while no frames arrive, seconds.")
+@click.option("--curve-secret", type=click.Path(dir_okay=False), default=None, metavar="NAME.key_secret",
+              help="CURVE: this node's key pair; encrypts and authenticates every socket.")
+@click.option("--curve-clients", type=click.Path(), default=None, metavar="PATH",
+              help="CURVE: public keys (a .key file or a folder of them) allowed on the vertex and control sockets "
+                   "(and on the frame socket with --frames-bind).")
+@click.option("--frames-server-key", type=click.Path(dir_okay=False), default=None, metavar="NAME.key",
+              help="CURVE: the capture node's public key (the frame socket connects to it).")
 def online(model_path, int8_path, provider, threads, spin, expect_topology, log_level, frames, publish, control,
-           encodings, lossless, frames_pattern, frames_bind, max_batch, heartbeat_s):
+           encodings, lossless, frames_pattern, frames_bind, max_batch, heartbeat_s, curve_secret, curve_clients,
+           frames_server_key):
     """Solve the newest frame as it arrives and publish vertex frames; answer describe/stats/ping."""
     from solver_node.frames import parse_encodings
     from solver_node.online import OnlineConfig, OnlineSolver
@@ -126,10 +156,12 @@ def online(model_path, int8_path, provider, threads, spin, expect_topology, log_
         encoding_list = parse_encodings(encodings)
     except ValueError as error:
         raise click.BadParameter(str(error), param_hint="--encodings") from None
+    server_curve, frames_curve = _curve_configs(curve_secret, curve_clients, frames_server_key, frames_bind)
     model = _open_model(model_path, int8_path, provider, threads, spin, expect_topology)
     config = OnlineConfig(frames=frames, publish=publish, control=control, encodings=encoding_list,
                           lossless=lossless, frames_pattern=frames_pattern, frames_bind=frames_bind,
-                          heartbeat_s=heartbeat_s, max_batch=max_batch)
+                          heartbeat_s=heartbeat_s, max_batch=max_batch, server_curve=server_curve,
+                          frames_curve=frames_curve)
     node = OnlineSolver(model, config)
     stop = threading.Event()
     for signum in (signal.SIGINT, signal.SIGTERM):

@@ -254,3 +254,41 @@ def test_heartbeats_while_idle_repeat_the_last_seq(model, context):
         assert all(b.header.seq == solved[-1].header.seq for b in beats)
     finally:
         node.stop()
+
+
+def test_curve_secured_node_refuses_unknown_clients(model, context, tmp_path):
+    from protocol.curve import CurveClient, CurveServer, generate_keypair
+    from protocol.sockets import ControlClient, ControlTimeout, Pusher, Subscriber
+
+    _, solver_secret = generate_keypair(tmp_path, "solver")
+    capture_public, capture_secret = generate_keypair(tmp_path / "capture", "capture")
+    viewer_public, viewer_secret = generate_keypair(tmp_path / "clients", "viewer")
+    _, intruder_secret = generate_keypair(tmp_path / "intruders", "intruder")
+    capture_server = CurveServer.from_files(capture_secret, tmp_path / "solver.key")
+    pusher = Pusher("tcp://127.0.0.1:*", curve=capture_server, context=context)
+    config = OnlineConfig(frames=pusher.endpoint, publish="tcp://127.0.0.1:*", control="tcp://127.0.0.1:*",
+                          frames_pattern="pull", lossless=True, heartbeat_s=0.05,
+                          server_curve=CurveServer.from_files(solver_secret, tmp_path / "clients"),
+                          frames_curve=CurveClient.from_files(solver_secret, capture_public))
+    node = OnlineSolver(model, config, context).start()
+    try:
+        viewer = CurveClient.from_files(viewer_secret, tmp_path / "solver.key")
+        verts = Subscriber(node.endpoints["publish"], ["verts/f32", Heartbeat.TOPIC], latest_only=False, curve=viewer,
+                           context=context)
+        assert isinstance(verts.recv(5000), Heartbeat), "the allowed viewer never got through"
+        pusher.send(make_frame(0, random_images(1, INPUT_HW)[0]))
+        message = None
+        while not isinstance(message, VertexFrame):
+            message = verts.recv(5000)
+            assert message is not None, "no vertex frame over CURVE"
+        assert message.source_seq == 0
+        with ControlClient(node.endpoints["control"], timeout_ms=3000, curve=viewer, context=context) as client:
+            assert isinstance(client.ping(), Pong)
+        intruder = CurveClient.from_files(intruder_secret, tmp_path / "solver.key")
+        with ControlClient(node.endpoints["control"], timeout_ms=300, retries=0, curve=intruder,
+                           context=context) as client:
+            with pytest.raises(ControlTimeout):
+                client.ping()
+    finally:
+        node.stop()
+        pusher.close()
