@@ -10,6 +10,8 @@ Must never import GL or torch, and must stay deterministic for a seed.
 
 from __future__ import annotations
 
+import functools
+
 import cv2
 import numpy as np
 
@@ -38,9 +40,17 @@ def _box_pixels(box, size):
     return int(round(u0 * width)), int(round(v0 * height)), int(round(u1 * width)), int(round(v1 * height))
 
 
-def make_albedo(face: FaceModel, seed: int | None = None) -> np.ndarray:
+def make_albedo(face: FaceModel) -> np.ndarray:
     """(H, W, 4) uint8 RGBA atlas: RGB albedo (sRGB), A = specular strength. Row index = v."""
-    seed = face.seed if seed is None else seed
+    # A face is fully determined by its seed, so one atlas per seed serves every renderer.
+    atlas = _albedo_for_seed(face.seed)
+    atlas.flags.writeable = False
+    return atlas
+
+
+@functools.lru_cache(maxsize=4)
+def _albedo_for_seed(seed: int) -> np.ndarray:
+    face = FaceModel(seed)
     rng = np.random.default_rng([seed, 0xA1BED0])
     width, height = ATLAS_SIZE
     atlas = np.zeros((height, width, 4), dtype=np.float32)

@@ -73,7 +73,7 @@ GAZE_X_DEG = 25.0
 GAZE_Y_DEG = 20.0
 UPPER_LID_OPEN_DEG = 30.0
 LOWER_LID_OPEN_DEG = 18.0
-SQUINT_LOWER_LID = 0.5  # fraction of the lower lid's opening a full squint closes
+SQUINT_LOWER_LID = 0.8  # fraction of the lower lid's opening a full squint closes
 SQUINT_UPPER_LID_DEG = 5.0
 LID_THICKNESS_CM = 0.1
 
@@ -186,6 +186,58 @@ def _base_normals(theta, phi, ident: Identity):
     return normal / np.linalg.norm(normal, axis=-1, keepdims=True)
 
 
+def _slit_rows_phi(ident: Identity):
+    return np.arcsin(ident.eye_y_cm / ident.crown_cm), np.arcsin(ident.mouth_y_cm / ident.chin_drop_cm)
+
+
+def _corner_theta(ident: Identity, phi, corner_x):
+    """Longitude at which the base surface reaches x = corner_x on latitude phi."""
+    unit = base_surface(np.array(np.pi / 2), np.array(phi), ident)[0]  # x at theta = 90 degrees
+    return float(np.arcsin(np.clip(corner_x / unit, -1.0, 1.0)))
+
+
+def _slit_spans(ident: Identity):
+    """(row selector, centre x, half width) of the mouth and the two eye slits."""
+    eye_phi, mouth_phi = _slit_rows_phi(ident)
+    spans = [(mouth_phi, 0.0, ident.mouth_half_width_cm)]
+    spans += [(eye_phi, ex, ident.eye_half_width_cm) for ex in _eye_x(ident)]
+    return spans
+
+
+def _grid_layout(ident: Identity):
+    """Grid longitudes/latitudes, slit rows and slit columns. The topology (rows, columns, which
+    vertices are split) is that of the default identity for every seed; the grid is only warped,
+    piecewise linearly, so the slits' rows and corners land on this identity's eyes and mouth."""
+    default = Identity()
+    thetas = _density_samples(*THETA_RANGE_RAD, GRID_COLUMNS, 0.0, 0.6, 3.0)
+    phis = _density_samples(*PHI_RANGE_RAD, GRID_ROWS, -0.22, 0.55, 4.0)
+    eye_phi0, mouth_phi0 = _slit_rows_phi(default)
+    eye_row = int(np.argmin(np.abs(phis - eye_phi0)))
+    mouth_row = int(np.argmin(np.abs(phis - mouth_phi0)))
+    phis[eye_row], phis[mouth_row] = eye_phi0, mouth_phi0
+    slits, knots0, knots1 = [], [], []
+    for (phi0, centre0, half0), (phi1, centre1, half1) in zip(_slit_spans(default), _slit_spans(ident), strict=True):
+        row = eye_row if phi0 == eye_phi0 else mouth_row
+        x = base_surface(thetas, np.full_like(thetas, phi0), default)[:, 0]
+        front = np.abs(thetas) < np.pi / 2
+        inside = np.nonzero(front & (np.abs(x - centre0) < half0))[0]
+        slits.append((row, inside[1:-1]))  # the corner vertices stay shared by both lips / lids
+        for edge, outside, sign in ((inside[0], inside[0] - 1, -1.0), (inside[-1], inside[-1] + 1, 1.0)):
+            knots0.append(0.5 * (thetas[edge] + thetas[outside]))
+            knots1.append(_corner_theta(ident, phi1, centre1 + sign * half1) + (knots0[-1] - _corner_theta(default, phi0, centre0 + sign * half0)))
+    order = np.argsort(knots0)
+    k0 = np.concatenate([[THETA_RANGE_RAD[0]], np.array(knots0)[order], [THETA_RANGE_RAD[1]]])
+    k1 = np.concatenate([[THETA_RANGE_RAD[0]], np.array(knots1)[order], [THETA_RANGE_RAD[1]]])
+    if np.any(np.diff(k1) <= 0):
+        raise ValueError("identity too far from the default: the slit corners would cross")
+    thetas = np.interp(thetas, k0, k1)
+    eye_phi1, mouth_phi1 = _slit_rows_phi(ident)
+    p0 = [PHI_RANGE_RAD[0], mouth_phi0, eye_phi0, PHI_RANGE_RAD[1]]
+    p1 = [PHI_RANGE_RAD[0], mouth_phi1, eye_phi1, PHI_RANGE_RAD[1]]
+    phis = np.interp(phis, p0, p1)
+    return thetas, phis, eye_row, mouth_row, slits
+
+
 def _eye_x(ident: Identity):
     return np.array([ident.eye_half_spacing_cm, -ident.eye_half_spacing_cm])
 
@@ -247,14 +299,7 @@ class FaceModel:
     # ----------------------------------------------------------------- geometry
     def _build_grid(self):
         ident = self.identity
-        thetas = _density_samples(*THETA_RANGE_RAD, GRID_COLUMNS, 0.0, 0.6, 3.0)
-        phis = _density_samples(*PHI_RANGE_RAD, GRID_ROWS, -0.22, 0.55, 4.0)
-        # The eye and mouth slits lie on grid rows: snap the nearest rows onto them.
-        self.eye_row = int(np.argmin(np.abs(phis - np.arcsin(ident.eye_y_cm / ident.crown_cm))))
-        phis[self.eye_row] = np.arcsin(ident.eye_y_cm / ident.crown_cm)
-        mouth_phi = -np.arcsin(-ident.mouth_y_cm / ident.chin_drop_cm)
-        self.mouth_row = int(np.argmin(np.abs(phis - mouth_phi)))
-        phis[self.mouth_row] = mouth_phi
+        thetas, phis, self.eye_row, self.mouth_row, slits = _grid_layout(ident)
         self.thetas, self.phis = thetas, phis
         theta, phi = np.meshgrid(thetas, phis)  # (rows, cols)
         base = base_surface(theta, phi, ident)
@@ -287,14 +332,9 @@ class FaceModel:
         grid_count = rows * cols
         index = np.arange(grid_count).reshape(rows, cols)
         lower_index = index.copy()  # what quads below a slit row use
-        xs = base[:, :, 0]
         slit_columns = []
         duplicated = []
-        for row, centre_x, half in [(self.mouth_row, 0.0, ident.mouth_half_width_cm)] + [
-            (self.eye_row, ex, ident.eye_half_width_cm) for ex in _eye_x(ident)
-        ]:
-            cols_in = np.nonzero(np.abs(xs[row] - centre_x) < half)[0]
-            cols_in = cols_in[1:-1] if len(cols_in) > 2 else cols_in  # corners stay shared
+        for row, cols_in in slits:
             slit_columns.append((row, cols_in))
             for c in cols_in:
                 lower_index[row, c] = grid_count + len(duplicated)
@@ -420,10 +460,11 @@ class FaceModel:
         mouth_front = self._surface_z(0.0, ident.mouth_y_cm)
         cavity_centre = np.array([0.0, ident.mouth_y_cm, mouth_front - 2.8])
         radii = np.array([2.9, 2.3, 2.6])
-        polar = np.radians(np.linspace(62.0, 180.0, 9))  # from the +Z axis; skip the front cap
+        polar = np.radians(np.linspace(62.0, 160.0, 8))  # from the +Z axis; skip the front cap
         azim = np.linspace(0.0, 2.0 * np.pi, 20, endpoint=False)
         pa, aa = np.meshgrid(polar, azim, indexing="ij")
         direction = np.stack([np.sin(pa) * np.cos(aa), np.sin(pa) * np.sin(aa), np.cos(pa)], axis=-1).reshape(-1, 3)
+        direction = np.concatenate([direction, [[0.0, 0.0, -1.0]]])  # the back pole closes the cup
         pos = cavity_centre + radii * direction
         uv = _atlas(np.stack([0.5 + 0.5 * direction[:, 0], 0.5 + 0.5 * direction[:, 1]], axis=1), ATLAS_MOUTH)
         tri = []
@@ -434,6 +475,8 @@ class FaceModel:
                 a1 = r * n_az + (j + 1) % n_az
                 b0, b1 = a0 + n_az, a1 + n_az
                 tri += [[a0, a1, b1], [a0, b1, b0]]
+        pole, last_ring = len(pos) - 1, (len(polar) - 1) * n_az
+        tri += [[last_ring + j, last_ring + (j + 1) % n_az, pole] for j in range(n_az)]
         self.cavity_range = (offset, offset + len(pos))
         add(pos, np.array(tri), uv, 3)
         # Teeth: two curved strips along the dental arch, behind the lips.
@@ -568,8 +611,8 @@ class FaceModel:
         normal_xz[:grid_n] = self.base_normal[self.grid_source] * [1.0, 0.0, 1.0]
         cheeks = sum(_gauss(x, y, s * 4.2, mouth_y + 0.8, 1.7, 1.9) for s in (1.0, -1.0))
         fields["cheek_puff"] = field(0.9 * cheeks, 0.9 * cheeks, 0.9 * cheeks) * normal_xz + field(0.0, 0.0, 0.2 * lips)
-        cheek_raise = sum(_gauss(x, y, s * ident.eye_half_spacing_cm, ident.eye_y_cm - 2.0, 1.8, 1.2) for s in (1, -1))
-        fields["squint"] = field(0.0, 0.35 * cheek_raise * outside_lids, 0.15 * cheek_raise * outside_lids)
+        cheek_raise = sum(_gauss(x, y, s * ident.eye_half_spacing_cm, ident.eye_y_cm - 1.9, 1.5, 1.0) for s in (1, -1))
+        fields["squint"] = field(0.0, 0.25 * cheek_raise * outside_lids, 0.1 * cheek_raise * outside_lids)
         tip_y = ident.eye_y_cm - ident.nose_tip_drop_cm
         alae = sum(_gauss(x, y, s * 1.3, tip_y - 0.5, 0.8, 0.8) for s in (1, -1))
         lateral_lip = sum(_gauss(x, y, s * 1.3, mouth_y + 0.6, 0.9, 0.6) for s in (1, -1)) * np.clip(lip_side, 0, 1)
@@ -685,7 +728,8 @@ class FaceModel:
         for centre in self.eye_centres:
             brows = front & (((x - centre[0]) / 2.7) ** 2 + ((y - brow_y - 0.3) / 1.3) ** 2 < 1.0)
             region[brows & (region == 3)] = 2
-            eyes = front & (((x - centre[0]) / 2.0) ** 2 + ((y - centre[1]) / 1.5) ** 2 < 1.0)
+            reach_y = np.where(y > centre[1], 1.5, 2.4)  # the lower lid and the cheek it bunches
+            eyes = front & (((x - centre[0]) / 2.1) ** 2 + ((y - centre[1]) / reach_y) ** 2 < 1.0)
             region[eyes] = 1
         region[(kind == 1) | (kind == 2)] = 1
         names = ("mouth", "eyes", "brows", "rest")

@@ -24,7 +24,7 @@ FRAMED_PLANE_Z_CM = 8.0  # that plane (head-stabilised z)
 CROP_ASPECT = 4.0 / 3.0  # w / h of the crop: the network sees 320 x 240
 HEAD_PIVOT_CM = (0.0, -9.0, -2.0)  # head rotates about the top of the neck
 MSAA_SAMPLES = 4
-WALL_Z_CM = -45.0
+WALL_RGB = (0.2, 0.2, 0.21)  # dark grey studio wall (sRGB albedo)
 
 _VERTEX_SHADER = """
 #version 330
@@ -65,7 +65,7 @@ in vec2 v_uv;
 out vec4 f_colour;
 void main() {
     vec4 tex = u_textured ? texture(u_albedo, v_uv) : vec4(u_colour, u_specular);
-    vec3 albedo = pow(tex.rgb, vec3(2.2));
+    vec3 albedo = tex.rgb * tex.rgb;  // sRGB to linear, gamma 2 (pow() costs llvmpipe dearly)
     vec3 n = normalize(v_normal);
     if (!gl_FrontFacing) n = -n;  // the mouth cavity is seen from inside
     vec3 view = normalize(u_camera - v_world);
@@ -74,9 +74,11 @@ void main() {
         + u_key_rgb * max(dot(n, u_key_dir), 0.0)
         + u_fill_rgb * max(dot(n, u_fill_dir), 0.0);
     vec3 h = normalize(u_key_dir + view);
-    float spec = tex.a * 0.35 * pow(max(dot(n, h), 0.0), 40.0) * step(0.0, dot(n, u_key_dir));
+    float c1 = max(dot(n, h), 0.0);
+    float c2 = c1 * c1, c4 = c2 * c2, c8 = c4 * c4, c16 = c8 * c8;
+    float spec = tex.a * 0.35 * (c16 * c16 * c8) * step(0.0, dot(n, u_key_dir));  // Blinn-Phong, exponent 40
     vec3 radiance = (albedo * light + spec * u_key_rgb) * u_gain;
-    f_colour = vec4(pow(clamp(radiance, 0.0, 1.0), vec3(1.0 / 2.2)), 1.0);
+    f_colour = vec4(sqrt(clamp(radiance, 0.0, 1.0)), 1.0);
 }
 """
 
@@ -226,21 +228,29 @@ class CameraRenderer:
             depth_attachment=self.ctx.depth_renderbuffer((self.width, self.height), samples=samples),
         )
         self.fbo = self.ctx.framebuffer(color_attachments=[self.ctx.renderbuffer((self.width, self.height), 4)])
-        self._wall_rgb = (0.17, 0.17, 0.18)
 
     def _scenery(self):
-        """Static meshes (never move with the head): studio wall, neck, shirt, each with a colour."""
-        wall = np.array([[-300, -300, WALL_Z_CM], [300, -300, WALL_Z_CM], [300, 300, WALL_Z_CM], [-300, 300, WALL_Z_CM]])
-        wall_tri = np.array([[0, 1, 2], [0, 2, 3]])
+        """Static meshes (never move with the head): neck and shirt, each with a colour. The studio
+        wall is the clear colour, lit the way the shader would light a plane facing the camera."""
         neck = _elliptic_tube([-6.0, -14.0, -22.0, -30.0], [5.0, 5.2, 5.6, 6.5], [4.6, 4.8, 5.0, 5.5], -2.0)
         shirt = _elliptic_tube(
             [-17.0, -19.0, -23.0, -30.0, -60.0], [6.0, 9.0, 15.0, 20.0, 23.0], [5.6, 7.0, 9.0, 11.0, 12.0], -2.5
         )
         return [
-            (wall.astype(np.float32), wall_tri, (0.16, 0.16, 0.17), 0.0),
             (neck[0], neck[1], (0.55, 0.40, 0.33), 0.1),
             (shirt[0], shirt[1], (0.12, 0.15, 0.24), 0.05),
         ]
+
+    def wall_rgb(self, light_gain: float) -> np.ndarray:
+        """The wall's pixel colour (0..1 RGB) under the studio lights times light_gain."""
+        u = self._uniforms
+        normal = np.array([0.0, 0.0, 1.0])
+        light = (
+            np.array(u["u_ambient_rgb"]) * 0.6
+            + np.array(u["u_key_rgb"]) * max(float(np.dot(normal, u["u_key_dir"])), 0.0)
+            + np.array(u["u_fill_rgb"]) * max(float(np.dot(normal, u["u_fill_dir"])), 0.0)
+        )
+        return np.sqrt(np.clip(np.array(WALL_RGB) ** 2 * light * light_gain, 0.0, 1.0))
 
     def _static_vao(self, pos, tri, colour, specular):
         normals = vertex_normals(pos, tri)
@@ -265,7 +275,7 @@ class CameraRenderer:
         self.fbo_ms.use()
         self.ctx.enable(moderngl.DEPTH_TEST)
         self.ctx.disable(moderngl.CULL_FACE)
-        self.fbo_ms.clear(*self._wall_rgb, 1.0, depth=1.0)
+        self.fbo_ms.clear(*self.wall_rgb(light_gain), 1.0, depth=1.0)
         self.prog["u_proj"].write(self.projection(pose.zoom).T.astype("f4").tobytes())
         self.prog["u_gain"].value = float(light_gain)
         self.prog["u_model"].write(np.eye(4, dtype="f4").tobytes())
