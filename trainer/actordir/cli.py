@@ -6,13 +6,18 @@ clean actor it prints a summary of the data. Must never import torch (these star
 
 from __future__ import annotations
 
+import os
 import sys
 import tomllib
 from collections import Counter
 
-import click
+# Damaged files are reported as problems with file and frame; FFmpeg's own log lines about the same
+# damage would only bury that report. Must be set before OpenCV opens its first video.
+os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")
 
-from capture_node.preprocess import PAPER_OUT_HW
+import click  # noqa: E402
+
+from capture_node.preprocess import PAPER_OUT_HW  # noqa: E402
 
 DECODE_CHOICES = ("all", "ends", "none")
 
@@ -144,7 +149,13 @@ def contact_sheet(actor_dir, out_path, per_kind, input_hw, thumb_height):
     """Save a PNG of sample frames per shot kind: raw (crop drawn) beside the preprocessed network input."""
     from trainer.actordir.actor import load_actor
     from trainer.actordir.contact_sheet import write_contact_sheet
+    from trainer.actordir.errors import ActorDirError
 
-    actor = load_actor(actor_dir)
+    try:
+        actor = load_actor(actor_dir)
+    except ActorDirError as exc:
+        click.echo(str(exc), err=True)
+        click.echo("run `trainer check` on it for the full report", err=True)
+        sys.exit(1)
     write_contact_sheet(actor, out_path, per_kind=per_kind, out_hw=tuple(input_hw), thumb_height=thumb_height)
     click.echo(f"wrote {out_path}")
