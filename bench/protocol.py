@@ -7,6 +7,7 @@
    and padding, no msgpack) at the same rate and fan-out, measured in the same run.
 2. Max sustained: the publisher sends as fast as it can; frames/s each subscriber decodes, against
    raw 60 KB bytes with the same fan-out.
+3. The pyzmq copy threshold: cost of send(copy=True) vs send(copy=False) at 60 KB, 1 MB and 4 MB.
 Loopback only, ephemeral ports, bounded to well under 2 minutes. `--seconds S` sets each
 measurement's length (default 1.0).
 """
@@ -212,6 +213,38 @@ def _run(pool: _Pool, mode: str, fanout: int, fps: float | None, seconds: float)
             "bytes": sent_bytes / max(sent, 1)}
 
 
+def _send_cost_us(nbytes: int, copy: bool, repeats: int) -> float:
+    """pyzmq-side cost of one send (a PUB with no subscriber discards at once): copy or zero-copy bookkeeping."""
+    import zmq
+
+    sock = zmq.Context.instance().socket(zmq.PUB)
+    sock.linger = 0
+    sock.bind("inproc://bench-copy-cost")
+    buffer = np.ones(nbytes, np.uint8)
+    try:
+        for _ in range(10):
+            sock.send(buffer, copy=copy)
+        start = time.perf_counter()
+        for _ in range(repeats):
+            sock.send(buffer, copy=copy)
+        return (time.perf_counter() - start) / repeats * 1e6
+    finally:
+        sock.close(0)
+
+
+def _copy_threshold_table() -> None:
+    import zmq
+
+    print(f"\npyzmq send cost per message (copy_threshold = {zmq.COPY_THRESHOLD} B): below it copy=False copies anyway")
+    print(f"{'bytes':>9} {'copy=True us':>13} {'copy=False us':>14} {'ratio':>6}")
+    for nbytes in (RAW_BYTES, 1_000_000, 4_000_000):
+        repeats = 2000 if nbytes < 100_000 else 300
+        copied, zero = _send_cost_us(nbytes, True, repeats), _send_cost_us(nbytes, False, repeats)
+        print(f"{nbytes:>9} {copied:>13.1f} {zero:>14.1f} {zero / copied:>6.2f}")
+    print("zero-copy hands ZeroMQ the caller's buffer: refilling it while queued corrupts frames already sent "
+          "(tests/protocol/test_pitfalls.py); protocol.encode() returns fresh bytes, so Publisher callers may reuse arrays")
+
+
 def main(argv: list[str]) -> int:
     parser = argparse.ArgumentParser(prog="python -m bench protocol", description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=1.0, help="length of each measurement (default 1.0)")
@@ -242,6 +275,7 @@ def main(argv: list[str]) -> int:
                       f"{r['decoded_fps'] / max(raw['decoded_fps'], 1e-9):>6.2f}", flush=True)
     finally:
         pool.close()
+    _copy_threshold_table()
     print(f"\nbench protocol took {time.monotonic() - started:.0f} s; reference (issue 2): raw 60 KB PUB/SUB over "
           f"loopback sustained 4,000 frames/s to one subscriber, p50 ~0.5 ms at 30 fps")
     return 0

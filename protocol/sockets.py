@@ -15,8 +15,9 @@ bound address is then in `.endpoint`. Nothing here may block forever or let a ba
 escape as anything but a counted error.
 
 Zero-copy: `encode()` returns a fresh immutable bytes object per message and the helpers hand
-that object to pyzmq, so a producer may overwrite its numpy arrays right after `send()`. (Sending
-a numpy buffer itself with copy=False is what corrupts queued frames; see tests/protocol.)
+that object to pyzmq (zero-copy from 64 KiB up, copied below, where pyzmq would copy anyway), so a
+producer may overwrite its numpy arrays right after `send()`. (Sending a numpy buffer itself with
+copy=False is what corrupts queued frames; see tests/protocol/test_pitfalls.py.)
 """
 
 import secrets
@@ -60,6 +61,13 @@ LOSSLESS_RCVHWM = 4096
 PUSH_HWM = 64
 HEARTBEAT_INTERVAL_S = 1.0  # a sender with nothing to send emits a heartbeat this often
 STALE_AFTER_S = 3.0  # a receiver that heard nothing (not even a heartbeat) for this long is stale
+
+
+def _copy(data: bytes) -> bool:
+    # Below pyzmq's copy_threshold (64 KiB) copy=False copies anyway, and costs about twice as much
+    # as copy=True (measured by bench/protocol.py: 7.9 vs 3.7 us at 60 KB); above it zero-copy is
+    # 35x cheaper at 1 MB, and safe because `data` is a fresh immutable bytes object.
+    return len(data) < zmq.COPY_THRESHOLD
 
 
 def new_stream_id() -> int:
@@ -279,7 +287,7 @@ class Publisher(_Closing):
     def send_bytes(self, data: bytes) -> int:
         """Publish an already-encoded message (a replayed recording): it must be one whole valid message."""
         try:
-            self._sock.send(data, zmq.NOBLOCK, copy=False)
+            self._sock.send(data, zmq.NOBLOCK, copy=_copy(data))
         except zmq.Again:  # only with XPUB_NODROP, which we never set; keep the never-block promise anyway
             return 0
         self.sent += 1
@@ -311,6 +319,8 @@ class Subscriber(_Receiving):
     two subscriptions may end up with neither (measured with libzmq 4.3.5; see the tests): hence one
     conflating socket per topic, plus a small plain socket for heartbeats. With topics=None one
     conflating socket takes everything (a heartbeat then replaces data only while the sender is idle).
+    A binding latest-only subscriber takes exactly one data topic and no heartbeats (two sockets
+    cannot bind one endpoint), so its staleness follows data alone.
     latest_only=False: one socket keeping up to `rcvhwm` messages (LOSSLESS_RCVHWM by default), for
     a recorder; lossless only while the reader keeps up and the publisher's queue (PUBLISH_HWM) holds.
     """
@@ -318,9 +328,10 @@ class Subscriber(_Receiving):
     def __init__(self, endpoint: str = VERTS_ENDPOINT, topics: Iterable[str] | None = None, latest_only: bool = True,
                  curve: CurveClient | None = None, bind: bool = False, rcvhwm: int | None = None,
                  context: zmq.Context | None = None, stale_after_s: float = STALE_AFTER_S):
-        if bind and latest_only and topics is not None and len(set(topics)) > 1:
-            raise ValueError("a binding latest-only Subscriber takes one topic (one socket per topic cannot share "
-                             "one bound endpoint)")
+        data_topics = None if topics is None else sorted(set(topics) - {Heartbeat.TOPIC})
+        if bind and latest_only and data_topics is not None and len(data_topics) != 1:
+            raise ValueError("a binding latest-only Subscriber takes exactly one data topic (its sockets cannot "
+                             "share one bound endpoint); connect instead, or use latest_only=False")
         self._curve = curve
         self.topics = None if topics is None else sorted(set(topics))
         self.latest_only = latest_only
@@ -328,9 +339,10 @@ class Subscriber(_Receiving):
         self.tracker = StreamTracker(stale_after_s)
         if self.topics is None:
             groups = [[b""]]
+        elif latest_only and bind:
+            groups = [[topic_prefix(data_topics[0])]]  # no heartbeat socket: staleness then follows data only
         elif latest_only:
-            data = [t for t in self.topics if t != Heartbeat.TOPIC]
-            groups = [[topic_prefix(t)] for t in data] + [[topic_prefix(Heartbeat.TOPIC)]]
+            groups = [[topic_prefix(t)] for t in data_topics] + [[topic_prefix(Heartbeat.TOPIC)]]
         else:
             groups = [[topic_prefix(t) for t in sorted(set(self.topics) | {Heartbeat.TOPIC})]]
         self._socks = []
@@ -367,7 +379,7 @@ class Pusher(_Closing):
         if not self._sock.poll(timeout_ms, zmq.POLLOUT):
             raise SendTimeout(f"{self.endpoint}: no puller took a message for {timeout_ms} ms "
                               f"(is the receiving node running and connected?)")
-        self._sock.send(data, copy=False)
+        self._sock.send(data, copy=_copy(data))
         self.sent += 1
         return len(data)
 

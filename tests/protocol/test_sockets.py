@@ -241,3 +241,32 @@ def test_publisher_owns_its_bytes_so_callers_may_reuse_arrays():
         vertices[...] = -1.0  # the messages are still queued (the reader has not read yet)
         got = [sub.recv(timeout_ms=3000) for _ in range(60)]
         assert all(m is not None and np.all(m.data == m.header.seq) for m in got)
+
+
+def test_latest_only_with_two_topics_gets_both():
+    """The workaround for CONFLATE's lost subscriptions (test_pitfalls): one conflating socket per topic."""
+    with (Publisher("tcp://127.0.0.1:*") as pub,
+          Subscriber(pub.endpoint, ["verts/f32", "verts/pca"], latest_only=True) as sub):
+        wait_joined(pub, sub)
+        seen = set()
+        deadline = time.monotonic() + 5
+        while seen != {"f32", "pca"} and time.monotonic() < deadline:
+            pub.send(vertex_frame(0, "f32"))
+            pub.send(vertex_frame(0, "pca"))
+            message = sub.recv(timeout_ms=50)
+            if message is not None:
+                seen.add(message.encoding)
+        assert seen == {"f32", "pca"}
+
+
+def test_binding_subscriber_collects_from_connecting_publishers(tmp_path):
+    with Subscriber(f"ipc://{tmp_path}/collect.sock", ["verts/f32"], latest_only=False, bind=True) as sub:
+        with Publisher(sub.endpoint, bind=False) as a, Publisher(sub.endpoint, bind=False) as b:
+            wait_joined(a, sub)
+            wait_joined(b, sub)
+            a.send(vertex_frame(0, stream=1))
+            b.send(vertex_frame(0, stream=2))
+            got = {sub.recv(timeout_ms=2000).header.stream for _ in range(2)}
+            assert got == {1, 2}
+    with pytest.raises(ValueError, match="exactly one data topic"):
+        Subscriber("tcp://127.0.0.1:*", ["verts/f32", "verts/pca"], latest_only=True, bind=True)
