@@ -27,7 +27,23 @@ target_include_directories(facecap_client SYSTEM INTERFACE ${MSGPACK_INCLUDE_DIR
 target_compile_definitions(facecap_client INTERFACE MSGPACK_NO_BOOST)
 target_link_libraries(facecap_client INTERFACE PkgConfig::ZMQ Threads::Threads)
 
+# Included from another project (add_subdirectory) only the library target is wanted by default.
+if(CMAKE_SOURCE_DIR STREQUAL CMAKE_CURRENT_SOURCE_DIR)
+  set(_facecap_top ON)
+else()
+  set(_facecap_top OFF)
+endif()
+option(FACECAP_CLIENT_BUILD_TESTS "Build facecap_subscribe and the ctest suites" ${_facecap_top})
+option(FACECAP_SANITIZE "Build the example and tests with AddressSanitizer and UBSan" OFF)
+if(NOT FACECAP_CLIENT_BUILD_TESTS)
+  return()
+endif()
+
 set(FACECAP_WARNINGS -Wall -Wextra -Wpedantic -Wshadow -Wconversion -Wno-sign-conversion)
+if(FACECAP_SANITIZE)
+  add_compile_options(-fsanitize=address,undefined -fno-sanitize-recover=undefined -fno-omit-frame-pointer)
+  add_link_options(-fsanitize=address,undefined)
+endif()
 
 add_executable(facecap_subscribe examples/facecap_subscribe.cpp)
 target_link_libraries(facecap_subscribe PRIVATE facecap_client)

@@ -159,7 +159,7 @@ class Report {
         throw std::runtime_error(args_.dump + ": cannot rename from " + dump_tmp());
     }
     const double span_s = frames_ > 1 ? static_cast<double>(t_last_ - t_first_) / 1e9 : 0.0;
-    std::printf("summary: %ld frames, ", frames_);
+    std::printf("summary: %ld frames,", frames_);
     line("", span_s > 0 ? static_cast<double>(frames_ - 1) / span_s : 0.0, capture_, publish_, s);
   }
 
