@@ -136,6 +136,8 @@ def test_duplicate_shot_names(actor_dir):
     [p] = check_actor(actor_dir)
     assert (p.code, p.file, p.field) == ("duplicate_shot", "shots/scene_01/shot.toml", "name")
     assert "also used by shots/facs_01/" in p.message
+    (actor_dir / "shots/facs_01/vertices.npy").unlink()  # a broken shot still claims its name
+    assert _codes(check_actor(actor_dir)) == ["duplicate_shot", "missing_file"]
 
 
 def test_missing_files_and_bad_toml(actor_dir):

@@ -169,21 +169,20 @@ def _inspect(root: Path, decode: str, progress) -> tuple[Actor | None, list[Prob
     shots: list[Shot] = []
     seen: dict[str, str] = {}
     for shot_dir in _shot_dirs(root):
-        shot = _check_shot(root, shot_dir, meta, vertex_count, decode, progress, report)
-        if shot is None:
-            continue
-        key = shot.name.casefold()  # case-insensitive: the names become files on macOS/Windows too
+        name, shot = _check_shot(root, shot_dir, meta, vertex_count, decode, progress, report)
+        key = name.casefold()  # case-insensitive: the names become files on macOS/Windows too
         if key in seen:
             report(
                 _rel(root, shot_dir / "shot.toml"),
-                f"duplicate shot name {shot.name!r} (also used by shots/{seen[key]}/)",
+                f"duplicate shot name {name!r} (also used by shots/{seen[key]}/)",
                 "duplicate_shot",
-                shot=shot.name,
+                shot=name,
                 field_name="name",
             )
             continue
         seen[key] = shot_dir.name
-        shots.append(shot)
+        if shot is not None:
+            shots.append(shot)
 
     if shots_root.is_dir():
         if not _shot_dirs(root):
@@ -321,7 +320,7 @@ def _find_one(shot_dir: Path, names: tuple[str, ...], directory: str) -> list[Pa
     return found
 
 
-def _check_shot(root, shot_dir: Path, meta, vertex_count, decode, progress, report) -> Shot | None:
+def _check_shot(root, shot_dir: Path, meta, vertex_count, decode, progress, report) -> tuple[str, Shot | None]:
     dir_name = shot_dir.name
     toml_rel = _rel(root, shot_dir / "shot.toml")
     name = dir_name
@@ -382,8 +381,8 @@ def _check_shot(root, shot_dir: Path, meta, vertex_count, decode, progress, repo
         )
         bad = True
     if bad:
-        return None
-    return Shot(name, kind, split, shot_dir, frames_found[0], vertex_found[0], frame_count, meta.get("fps") or 0.0, notes)
+        return name, None
+    return name, Shot(name, kind, split, shot_dir, frames_found[0], vertex_found[0], frame_count, meta.get("fps") or 0.0, notes)
 
 
 def _check_checksums(root, shot_dir: Path, name, table, report) -> None:
