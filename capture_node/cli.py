@@ -113,20 +113,35 @@ def main():
 @click.option("--drain-s", type=click.FloatRange(min=0), default=10.0,
               help="At the end, keep pushing the lossless backlog this long.")
 @click.option("--heartbeat-s", type=click.FloatRange(min=0.05), default=1.0, help="Heartbeat period when idle.")
+@click.option("--curve-secret", type=click.Path(dir_okay=False), default=None, metavar="NAME.key_secret",
+              help="CURVE: this node's key pair; encrypts and authenticates the frame, preview and lossless sockets.")
+@click.option("--curve-clients", type=click.Path(), default=None, metavar="PATH",
+              help="CURVE: public keys (a .key file or a folder of them) allowed to connect.")
 @click.option("--progress/--no-progress", default=True, help="Show a tqdm status line.")
-def run_command(source, crop, model, actor, out_hw, fps, publish, preview, preview_hz, preview_width, lossless, take, raw, realtime,
-                frames, tc_mode, tc_start, tc_rate, segment_frames, drain_s, heartbeat_s, progress):
+def run_command(source, crop, model, actor, out_hw, fps, publish, preview, preview_hz, preview_width, lossless, take,
+                raw, realtime, frames, tc_mode, tc_start, tc_rate, segment_frames, drain_s, heartbeat_s, curve_secret,
+                curve_clients, progress):
     """Capture: source -> preprocess -> take + solver + preview, printing frames captured/published/recorded."""
     try:
-        timecode = TimecodeSettings(mode="start" if tc_start else tc_mode,
-                                    rate=parse_rate(tc_rate), start=tc_start)
-    except ValueError as error:
+        timecode = TimecodeSettings(mode="start" if tc_start else tc_mode, rate=parse_rate(tc_rate), start=tc_start)
+        out_hw = parse_hw(out_hw) if out_hw else None
+    except ValueError as error:  # ProtocolError and CropConfigError are ValueErrors too
         raise click.BadParameter(str(error)) from None
+    curve = None
+    if curve_secret or curve_clients:
+        if not (curve_secret and curve_clients):
+            raise click.UsageError("CURVE needs both --curve-secret and --curve-clients")
+        from protocol.curve import CurveError, CurveServer
+
+        try:
+            curve = CurveServer.from_files(curve_secret, curve_clients)
+        except CurveError as error:
+            raise click.BadParameter(str(error)) from None
     config = CaptureConfig(source=source, realtime=realtime, fps=fps, crop=crop, model=model, actor=actor,
-                           out_hw=parse_hw(out_hw) if out_hw else None, publish=publish or None,
-                           preview=preview or None, preview_hz=preview_hz, preview_width_px=preview_width, lossless=lossless or None, take=take,
-                           raw=raw, frames=frames, timecode=timecode, heartbeat_s=heartbeat_s, drain_s=drain_s,
-                           segment_frames=segment_frames)
+                           out_hw=out_hw, publish=publish or None, preview=preview or None, preview_hz=preview_hz,
+                           preview_width_px=preview_width, lossless=lossless or None, take=take, raw=raw,
+                           frames=frames, timecode=timecode, heartbeat_s=heartbeat_s, drain_s=drain_s,
+                           segment_frames=segment_frames, curve=curve)
     bar = None
     if progress:
         from tqdm import tqdm

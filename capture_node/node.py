@@ -55,6 +55,7 @@ class CaptureConfig:
     segment_frames: int = 900
     backoff_s: tuple[float, float] = (0.25, 8.0)
     max_source_failures: int | None = None
+    curve: object = None  # protocol.curve.CurveServer: encrypt and authenticate every bound socket
 
 
 @dataclass
@@ -114,14 +115,14 @@ class CaptureNode:
         failure: Exception | None = None
         try:
             if cfg.publish:
-                live = LivePublisher(cfg.publish, stream=self.stamper.stream)
+                live = LivePublisher(cfg.publish, stream=self.stamper.stream, curve=cfg.curve)
                 self.endpoints["publish"] = live.endpoint
             if cfg.preview:
                 preview = PreviewPublisher(cfg.preview, stream=self.stamper.stream, rate_hz=cfg.preview_hz,
-                                           max_width_px=cfg.preview_width_px)
+                                           max_width_px=cfg.preview_width_px, curve=cfg.curve)
                 self.endpoints["preview"] = preview.endpoint
             if cfg.lossless:
-                pusher = LosslessPusher(cfg.lossless)
+                pusher = LosslessPusher(cfg.lossless, curve=cfg.curve)
                 self.endpoints["lossless"] = pusher.endpoint
             self.ready.set()  # sockets are up: a viewer sees heartbeats even while the camera is missing
             self._wait_for_source(source, live, preview)

@@ -169,3 +169,35 @@ def test_frames_option_stops_and_crop_outside_the_frame_is_refused(tmp_path):
 
     with pytest.raises(CropConfigError, match=r"outside the 320x240 source frame"):
         CaptureNode(CaptureConfig(source=str(video), crop="300,0,64,48", publish=None, preview=None)).run()
+
+
+def test_curve_only_an_allowed_key_receives_frames(tmp_path):
+    from protocol.curve import CurveClient, CurveServer, generate_keypair
+
+    capture_public, capture_secret = generate_keypair(tmp_path / "keys", "capture")
+    solver_public, solver_secret = generate_keypair(tmp_path / "keys", "solver")
+    _, stranger_secret = generate_keypair(tmp_path / "others", "stranger")
+    video = write_video(tmp_path / "a.mkv", frames=10, size=SIZE)
+    config = CaptureConfig(source=str(video), realtime=False, crop="40,20,240,180", out_hw=HW, publish=None,
+                           preview=None, lossless=ANY_PORT, drain_s=10,
+                           curve=CurveServer.from_files(capture_secret, solver_public))
+    node, thread, result = start(config)
+    endpoint = node.endpoints["lossless"]
+    stranger = Puller(endpoint, curve=CurveClient.from_files(stranger_secret, capture_public))
+    allowed = Puller(endpoint, curve=CurveClient.from_files(solver_secret, capture_public))
+    got, stolen = [], []
+    try:
+        deadline = time.monotonic() + 15
+        while len(got) < 10 and time.monotonic() < deadline:
+            message = allowed.recv(timeout_ms=100)
+            if message is not None:
+                got.append(message)
+            message = stranger.recv(timeout_ms=0)
+            if message is not None:
+                stolen.append(message)
+        thread.join(10)
+    finally:
+        allowed.close()
+        stranger.close()
+    assert "error" not in result, result.get("error")
+    assert [m.header.seq for m in got] == list(range(10)) and stolen == []
