@@ -31,6 +31,7 @@ import zmq
 from protocol.curve import CurveClient, CurveServer
 from protocol.errors import ProtocolError
 from protocol.messages import (
+    MAX_MESSAGE_BYTES,
     DescribeReply,
     ErrorReply,
     Header,
@@ -59,6 +60,8 @@ PUBLISH_HWM = 256
 LOSSLESS_RCVHWM = 4096
 # PUSH/PULL queue: the sender blocks when it is full, so this only smooths bursts.
 PUSH_HWM = 64
+# libzmq drops a peer that sends more than this (before allocating it): requests are ~100 bytes.
+MAX_REQUEST_BYTES = 64 * 1024
 HEARTBEAT_INTERVAL_S = 1.0  # a sender with nothing to send emits a heartbeat this often
 STALE_AFTER_S = 3.0  # a receiver that heard nothing (not even a heartbeat) for this long is stale
 
@@ -350,6 +353,7 @@ class Subscriber(_Receiving):
             for prefixes in groups:
                 conflate = latest_only and prefixes != [topic_prefix(Heartbeat.TOPIC)]
                 options = {zmq.CONFLATE: 1} if conflate else {zmq.RCVHWM: rcvhwm or LOSSLESS_RCVHWM}
+                options[zmq.MAXMSGSIZE] = MAX_MESSAGE_BYTES
                 sock, self.endpoint = _socket(zmq.SUB, endpoint, bind, curve, context, options, prefixes)
                 self._socks.append(sock)
         except Exception:
@@ -391,7 +395,8 @@ class Puller(_Receiving):
                  rcvhwm: int = PUSH_HWM, context: zmq.Context | None = None, stale_after_s: float = STALE_AFTER_S,
                  deliver_heartbeats: bool = False):
         self._curve = curve
-        self._sock, self.endpoint = _socket(zmq.PULL, endpoint, bind, curve, context, {zmq.RCVHWM: rcvhwm})
+        self._sock, self.endpoint = _socket(zmq.PULL, endpoint, bind, curve, context,
+                                            {zmq.RCVHWM: rcvhwm, zmq.MAXMSGSIZE: MAX_MESSAGE_BYTES})
         self._deliver_heartbeats = deliver_heartbeats
         self.tracker = StreamTracker(stale_after_s)
 
@@ -418,7 +423,8 @@ class ControlServer(_Closing):
                  bind: bool = True, curve: CurveServer | None = None, context: zmq.Context | None = None,
                  stream: int | None = None, node: str = "solver"):
         self._curve = curve
-        self._sock, self.endpoint = _socket(zmq.REP, endpoint, bind, curve, context, {})
+        self._sock, self.endpoint = _socket(zmq.REP, endpoint, bind, curve, context,
+                                            {zmq.MAXMSGSIZE: MAX_REQUEST_BYTES})
         self.handler = handler
         self.stream = new_stream_id() if stream is None else stream
         self.node = node
@@ -436,7 +442,14 @@ class ControlServer(_Closing):
             return False
         parts = self._sock.recv_multipart()
         self.counters.requests += 1
-        self._sock.send(encode(self._answer(parts)))
+        reply = self._answer(parts)
+        try:
+            data = encode(reply)
+        except Exception as error:  # the handler returned something that cannot travel
+            self.counters.handler_errors += 1
+            self.counters.last_error = f"reply not encodable: {type(error).__name__}: {error}"
+            data = encode(ErrorReply(self.header(), "internal", self.counters.last_error))
+        self._sock.send(data)
         return True
 
     def _answer(self, parts: list[bytes]) -> Message:

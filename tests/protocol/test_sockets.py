@@ -270,3 +270,21 @@ def test_binding_subscriber_collects_from_connecting_publishers(tmp_path):
             assert got == {1, 2}
     with pytest.raises(ValueError, match="exactly one data topic"):
         Subscriber("tcp://127.0.0.1:*", ["verts/f32", "verts/pca"], latest_only=True, bind=True)
+
+
+def test_control_server_survives_bad_replies_and_oversized_requests():
+    with ControlServer(lambda request: {"not": "a message"}, "tcp://127.0.0.1:*") as server:
+        server.start()
+        with ControlClient(server.endpoint, timeout_ms=2000) as client:
+            with pytest.raises(RemoteError, match="internal: reply not encodable"):
+                client.stats()
+        raw = zmq.Context.instance().socket(zmq.REQ)
+        raw.linger = 0
+        raw.connect(server.endpoint)
+        raw.send(bytes(2_000_000))  # over MAX_REQUEST_BYTES: libzmq drops this peer unread
+        assert not raw.poll(300)
+        raw.close(0)
+        with ControlClient(server.endpoint, timeout_ms=2000) as client:
+            with pytest.raises(RemoteError):
+                client.ping()
+        assert server.counters.requests == 2 and server.counters.handler_errors == 2
