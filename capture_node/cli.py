@@ -250,5 +250,21 @@ def take_info_command(take_dir, verify, as_json):
             click.echo(f"{key}: {value}")
 
 
+@main.command("list-sources", context_settings=CONTEXT)
+def list_sources_command():
+    """List the cameras this machine can see: V4L2 devices (cam:N) and OAK devices (oak:MXID)."""
+    import glob
+
+    for path in sorted(glob.glob("/dev/video*"), key=lambda p: int(p[len("/dev/video"):] or 0)):
+        click.echo(f"cam:{path[len('/dev/video'):]}    {path}")
+    try:
+        import depthai
+
+        for info in depthai.Device.getAllAvailableDevices():
+            click.echo(f"oak:{info.getDeviceId()}    {info.name} ({info.state.name})")
+    except ImportError:
+        click.echo("(depthai not installed: OAK cameras not listed)")
+
+
 if __name__ == "__main__":
     main()

@@ -10,6 +10,7 @@ import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from pathlib import Path
 
 from capture_node.crop import CropChoice, check_against_source, resolve_crop
 from capture_node.preprocess import preprocess
@@ -96,6 +97,7 @@ class CaptureNode:
         self.endpoints: dict[str, str] = {}
         self.ready = threading.Event()  # sockets bound (tests and launchers connect after this)
         self.take: TakeWriter | None = None
+        self._last_queue_warning_s = -1e9
 
     def stop(self) -> None:
         self.stop_event.set()
@@ -106,6 +108,9 @@ class CaptureNode:
     def run(self) -> CaptureCounts:
         cfg, counts = self.config, self.counts
         live = preview = pusher = None
+        if cfg.take and Path(cfg.take).exists() and any(Path(cfg.take).iterdir()):
+            raise CaptureError(f"take {cfg.take}: directory exists and is not empty; a take is never overwritten, "
+                               f"choose a new take name", counts)
         built = open_source(cfg.source, realtime=cfg.realtime, fps=cfg.fps) if isinstance(cfg.source, str) \
             else cfg.source
         source = ReconnectingSource(built,
@@ -169,6 +174,7 @@ class CaptureNode:
                     counts.previews = preview.sent
                 self._update(live, pusher)
                 last_data_ns = time.monotonic_ns()
+                self._watch_take_queue(source.fps)
                 self.on_frame(counts)
         except (TakeError, CaptureError) as error:
             failure = error
@@ -208,6 +214,16 @@ class CaptureNode:
                           frames_per_segment=cfg.segment_frames, meta=meta)
         self.on_event(f"recording take {take.dir}")
         return take
+
+    def _watch_take_queue(self, fps: float) -> None:
+        """Warn (every 5 s at most) when the disk falls behind: frames are still kept, but in memory."""
+        if self.take is None or self.take.queue_depth <= max(2 * fps, 30):
+            return
+        now = time.monotonic()
+        if now - self._last_queue_warning_s >= 5.0:
+            self._last_queue_warning_s = now
+            self.on_event(f"take writer is {self.take.queue_depth} frames behind: the disk is slower than the "
+                          f"camera; nothing is dropped, but memory use grows (record to a faster disk or drop --raw)")
 
     def _heartbeat(self, live, preview, state: str) -> None:
         for publisher in (live, preview):

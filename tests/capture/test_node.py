@@ -201,3 +201,33 @@ def test_curve_only_an_allowed_key_receives_frames(tmp_path):
         stranger.close()
     assert "error" not in result, result.get("error")
     assert [m.header.seq for m in got] == list(range(10)) and stolen == []
+
+
+def test_a_slow_disk_is_reported_and_still_loses_nothing(tmp_path, monkeypatch):
+    from capture_node import take as take_module
+
+    real = take_module._write_all
+
+    def slow_disk(fd, data):
+        time.sleep(0.01)
+        real(fd, data)
+
+    monkeypatch.setattr(take_module, "_write_all", slow_disk)
+    video = write_video(tmp_path / "a.mkv", frames=120, size=(160, 120))
+    events = []
+    config = CaptureConfig(source=str(video), realtime=False, crop="0,0,160,120", out_hw=(12, 16), publish=None,
+                           preview=None, take=str(tmp_path / "T"))
+    counts = CaptureNode(config, on_event=events.append).run()
+    assert counts.captured == counts.recorded == 120 and counts.max_take_queue > 60
+    assert any("frames behind: the disk is slower" in e for e in events)
+    assert [f.header.seq for f in TakeReader(tmp_path / "T")] == list(range(120))
+
+
+def test_an_existing_take_is_refused_before_capture_starts(tmp_path):
+    (tmp_path / "T").mkdir()
+    (tmp_path / "T" / "manifest.json").write_text("{}")
+    from capture_node.node import CaptureError
+
+    with pytest.raises(CaptureError, match="never overwritten"):
+        CaptureNode(CaptureConfig(source="/nonexistent.mkv", take=str(tmp_path / "T"), publish=None,
+                                  preview=None)).run()
