@@ -154,6 +154,9 @@ class StreamTracker:
     """Sequence, restart and liveness bookkeeping per topic for one receiving socket."""
 
     stale_after_s: float = STALE_AFTER_S
+    # Heartbeats may reveal frames lost before a pause only when they share the data's socket (and so
+    # its ordering); a latest-only subscriber reads them from a socket of their own.
+    heartbeat_gaps: bool = True
     stats: StreamStats = field(default_factory=StreamStats)
     last: dict[str, tuple[int, int]] = field(default_factory=dict)  # topic -> (stream, seq)
     last_message_s: float | None = None
@@ -174,7 +177,7 @@ class StreamTracker:
             self.stats.heartbeats += 1
             self.last_heartbeat = message
             # The heartbeat repeats the sender's last data seq: data lost just before a pause shows here.
-            for topic, (stream, seq) in self.last.items():
+            for topic, (stream, seq) in self.last.items() if self.heartbeat_gaps else ():
                 if stream == header.stream and header.seq > seq:
                     self._gap(header.seq - seq)
                     self.last[topic] = (stream, header.seq)
@@ -339,7 +342,7 @@ class Subscriber(_Receiving):
         self.topics = None if topics is None else sorted(set(topics))
         self.latest_only = latest_only
         self._deliver_heartbeats = self.topics is None or Heartbeat.TOPIC in self.topics
-        self.tracker = StreamTracker(stale_after_s)
+        self.tracker = StreamTracker(stale_after_s, heartbeat_gaps=not latest_only)
         if self.topics is None:
             groups = [[b""]]
         elif latest_only and bind:
@@ -529,7 +532,10 @@ class ControlClient(_Closing):
         self.stream = new_stream_id()
         self.seq = 0
         self.reconnects = 0
-        self._sock, self.endpoint = _socket(zmq.REQ, endpoint, False, curve, context, {})
+        self._sock, self.endpoint = self._open()
+
+    def _open(self) -> tuple[zmq.Socket, str]:
+        return _socket(zmq.REQ, self.target, False, self._curve, self._context, {zmq.MAXMSGSIZE: MAX_MESSAGE_BYTES})
 
     def request(self, kind: str) -> Message:
         """Send req.<kind> and return the decoded reply (ErrorReply included); raises ControlTimeout."""
@@ -547,7 +553,7 @@ class ControlClient(_Closing):
 
     def _reconnect(self) -> None:
         self._sock.close(0)
-        self._sock, self.endpoint = _socket(zmq.REQ, self.target, False, self._curve, self._context, {})
+        self._sock, self.endpoint = self._open()
         self.reconnects += 1
 
     def _expect(self, kind: str, reply_type):

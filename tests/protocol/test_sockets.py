@@ -288,3 +288,42 @@ def test_control_server_survives_bad_replies_and_oversized_requests():
             with pytest.raises(RemoteError):
                 client.ping()
         assert server.counters.requests == 2 and server.counters.handler_errors == 2
+
+
+def test_publisher_restart_on_the_same_endpoint_is_seen(tmp_path):
+    endpoint = f"ipc://{tmp_path}/verts.sock"
+    with Subscriber(endpoint, ["verts/f32"], latest_only=False) as sub:
+        with Publisher(endpoint) as first:
+            wait_joined(first, sub)
+            first.send(vertex_frame(0, stream=first.stream))
+            first.send(vertex_frame(1, stream=first.stream))
+            assert [sub.recv(timeout_ms=2000).header.seq for _ in range(2)] == [0, 1]
+        with Publisher(endpoint) as second:  # the node came back: new stream id, seq from 0
+            wait_joined(second, sub)  # ZeroMQ reconnected by itself
+            second.send(vertex_frame(0, stream=second.stream))
+            assert sub.recv(timeout_ms=2000).header.stream == second.stream
+        assert sub.stats.restarts == 1 and sub.stats.regressions == 0 and sub.stats.sequence_gaps == 0
+
+
+def test_full_size_describe_over_control():
+    from protocol import DescribeReply
+
+    v, k = 5000, 160
+    rng = np.random.default_rng(0)
+    reply_box = []
+
+    def handle(request):
+        if request.kind != "describe":
+            return None
+        reply_box.append(DescribeReply(
+            server.header(), "m", "0" * 16, "cm", rng.integers(0, v, (9900, 3)).astype(np.uint32),
+            rng.standard_normal((v, 3)).astype(np.float32), rng.standard_normal((k, 3 * v)).astype(np.float32),
+            np.zeros(3 * v, np.float32), np.ones(v, np.uint8), (0, 0, 8, 8), (8, 8), (240, 320)))
+        return reply_box[-1]
+
+    with ControlServer(handle, "tcp://127.0.0.1:*") as server:
+        server.start()
+        with ControlClient(server.endpoint, timeout_ms=5000) as client:
+            got = client.describe()
+        assert got.basis.shape == (k, 3 * v) and got.basis.tobytes() == reply_box[0].basis.tobytes()
+        assert np.array_equal(got.triangles, reply_box[0].triangles)
