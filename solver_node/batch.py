@@ -179,11 +179,11 @@ def _solve_one(model, source: _Input, out_dir: Path, batch_size: int, formats: l
     pc2_path = out_dir / f"{source.name}.pc2"
     outputs = _output_paths(out_dir, source.name, formats)
     result = BatchResult(source.path, source.frame_count, outputs)
-    if not restart and all(p.exists() for p in outputs) and pc2_path.exists():
-        if read_pc2_header(pc2_path)["sample_count"] == source.frame_count:
-            log.info("%s: already solved (%d frames in %s); skipping", source.path, source.frame_count, pc2_path)
-            result.skipped = True
-            return result
+    if not restart and all(_complete(p, source.frame_count) for p in outputs):
+        log.info("%s: already solved (%d frames in %s); skipping", source.path, source.frame_count,
+                 ", ".join(map(str, outputs)))
+        result.skipped = True
+        return result
     vertex_count = model.card.vertex_count
     try:
         writer = PC2Writer(pc2_path, vertex_count, resume=not restart)
@@ -244,6 +244,24 @@ def _solve_one(model, source: _Input, out_dir: Path, batch_size: int, formats: l
         pc2_path.unlink()
     log.info("%s: %d frames -> %s", source.path, source.frame_count, ", ".join(map(str, outputs)))
     return result
+
+
+def _complete(path: Path, frame_count: int) -> bool:
+    """An output from an earlier run that holds exactly frame_count frames (final names are only ever complete,
+    but the footage may have changed since)."""
+    from trainer.actordir.mesh import obj_sequence_paths
+    from trainer.actordir.pointcache import PointCacheError, read_npy, read_pc2_header
+
+    if not path.exists():
+        return False
+    try:
+        if path.suffix == ".pc2":
+            return read_pc2_header(path)["sample_count"] == frame_count
+        if path.suffix == ".npy":
+            return read_npy(path).shape[0] == frame_count
+        return len(obj_sequence_paths(path)) == frame_count
+    except (PointCacheError, OSError):
+        return False
 
 
 def _output_paths(out_dir: Path, name: str, formats: list[str]) -> list[Path]:

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import click
 
-from solver_node.model import PROVIDER_ORDER, ModelError, SessionTuning, SolverModel
+from solver_node.model import PROVIDER_ORDER, ModelError, SessionTuning, SolverModel, choose_int8_model
 
 log = logging.getLogger("solver_node")
 CONTEXT = {"show_default": True, "help_option_names": ["-h", "--help"], "max_content_width": 110}
@@ -65,7 +65,11 @@ def _common(function):
         click.option("--model", "model_path", required=True, type=click.Path(dir_okay=False),
                      help="model.onnx written by `trainer export`."),
         click.option("--int8", "int8_path", type=click.Path(dir_okay=False), default=None,
-                     help="int8 model from `trainer calibrate` to run instead (checked against --model)."),
+                     help="int8 model from `trainer calibrate` to run instead (checked against --model); "
+                          "default: MODEL_int8.onnx beside --model when --precision allows."),
+        click.option("--precision", type=click.Choice(["auto", "fp32", "int8"]), default="auto",
+                     help="auto = the calibrated int8 model when one exists and the CPU provider runs it "
+                          "(about 3.5x faster there), else fp32."),
         click.option("--provider", type=click.Choice(("auto",) + PROVIDER_ORDER), default="auto",
                      help="Execution provider; auto = TensorRT, then CUDA, then CPU."),
         click.option("--threads", type=click.IntRange(0, 256), default=0,
@@ -81,8 +85,11 @@ def _common(function):
     return function
 
 
-def _open_model(model_path, int8_path, provider, threads, spin, expect_topology) -> SolverModel:
+def _open_model(model_path, int8_path, precision, provider, threads, spin, expect_topology) -> SolverModel:
     try:
+        int8_path = choose_int8_model(Path(model_path), int8_path and Path(int8_path), precision, provider)
+        if int8_path is not None:
+            log.info("running the int8 model %s (precision %s)", int8_path, precision)
         return SolverModel(model_path, provider=provider, expected_topology=expect_topology, int8_path=int8_path,
                            tuning=SessionTuning(intra_op_threads=threads, spin=spin))
     except ModelError as error:
@@ -144,7 +151,7 @@ def main():
                    "(and on the frame socket with --frames-bind).")
 @click.option("--frames-server-key", type=click.Path(dir_okay=False), default=None, metavar="NAME.key",
               help="CURVE: the capture node's public key (the frame socket connects to it).")
-def online(model_path, int8_path, provider, threads, spin, expect_topology, log_level, frames, publish, control,
+def online(model_path, int8_path, precision, provider, threads, spin, expect_topology, log_level, frames, publish, control,
            encodings, lossless, frames_pattern, frames_bind, max_batch, heartbeat_s, curve_secret, curve_clients,
            frames_server_key):
     """Solve the newest frame as it arrives and publish vertex frames; answer describe/stats/ping."""
@@ -157,7 +164,7 @@ def online(model_path, int8_path, provider, threads, spin, expect_topology, log_
     except ValueError as error:
         raise click.BadParameter(str(error), param_hint="--encodings") from None
     server_curve, frames_curve = _curve_configs(curve_secret, curve_clients, frames_server_key, frames_bind)
-    model = _open_model(model_path, int8_path, provider, threads, spin, expect_topology)
+    model = _open_model(model_path, int8_path, precision, provider, threads, spin, expect_topology)
     config = OnlineConfig(frames=frames, publish=publish, control=control, encodings=encoding_list,
                           lossless=lossless, frames_pattern=frames_pattern, frames_bind=frames_bind,
                           heartbeat_s=heartbeat_s, max_batch=max_batch, server_curve=server_curve,
@@ -190,7 +197,7 @@ def online(model_path, int8_path, provider, threads, spin, expect_topology, log_
               help="Crop rectangle in source pixels for footage not shot at the card's source size "
                    "(default: the model card's crop).")
 @click.option("--progress/--no-progress", default=True, help="Show a progress bar per input.")
-def batch(model_path, int8_path, provider, threads, spin, expect_topology, log_level, inputs, out_dir, batch_size,
+def batch(model_path, int8_path, precision, provider, threads, spin, expect_topology, log_level, inputs, out_dir, batch_size,
           formats, restart, crop, progress):
     """Solve every frame of videos, image sequences or recorded takes, in order, into point caches."""
     from solver_node.batch import BatchError, parse_formats, solve_inputs
@@ -208,7 +215,7 @@ def batch(model_path, int8_path, provider, threads, spin, expect_topology, log_l
             crop_rect = Crop.parse(crop).as_tuple()
         except PreprocessError as error:
             raise click.BadParameter(str(error), param_hint="--crop") from None
-    model = _open_model(model_path, int8_path, provider, threads, spin, expect_topology)
+    model = _open_model(model_path, int8_path, precision, provider, threads, spin, expect_topology)
     try:
         results = solve_inputs(model, [Path(p) for p in inputs], Path(out_dir), batch_size=batch_size,
                                formats=format_list, restart=restart, crop=crop_rect, progress=progress)

@@ -186,6 +186,30 @@ class SolverModel:
                 f"{self.input_hw[1]}, {self.card.vertex_count} vertices, topology {self.card.topology_hash}")
 
 
+def int8_sibling(model_path: Path) -> Path:
+    """Where `trainer calibrate` puts the int8 model of a run: model.onnx -> model_int8.onnx."""
+    return model_path.with_name(f"{model_path.stem}_int8{model_path.suffix}")
+
+
+def choose_int8_model(model_path: Path, int8_path: Path | None, precision: str, provider: str) -> Path | None:
+    """The int8 model to run, or None for fp32. precision "auto" takes a calibrated sibling only where the CPU
+    provider runs it (static QDQ int8 is the CPU's fast path; GPU providers get their speed from fp32/fp16)."""
+    if precision == "fp32":
+        if int8_path is not None:
+            raise ModelError(f"{int8_path}: an int8 model was given but --precision is fp32")
+        return None
+    if int8_path is not None:
+        return int8_path
+    sibling = int8_sibling(model_path)
+    if precision == "int8":
+        if not sibling.is_file():
+            raise ModelError(f"{model_path}: --precision int8 but no int8 model given and {sibling.name} does not "
+                             f"exist beside it (make one with `trainer calibrate RUN_DIR`)")
+        return sibling
+    on_cpu = resolve_providers(provider)[0] == PROVIDER_NAMES["cpu"]
+    return sibling if sibling.is_file() and on_cpu else None
+
+
 def read_card(path: Path) -> ModelCard:
     """The ModelCard from a model file's metadata, read through onnxruntime (no onnx package needed)."""
     path = Path(path)

@@ -112,3 +112,21 @@ def test_choose_batch_size_and_warm_up(tiny_model):
     assert model.warmed_batches == {1, 4}
     assert model.choose_batch_size((1, 4), seconds=0.05) in (1, 4)
     assert model.frames_per_second(2, seconds=0.05) > 0
+
+
+def test_int8_choice(tiny_model, tmp_path):
+    import shutil
+
+    from solver_node.model import choose_int8_model, int8_sibling
+
+    model = tmp_path / "model.onnx"
+    shutil.copy(tiny_model[0], model)
+    assert int8_sibling(model) == tmp_path / "model_int8.onnx"
+    assert choose_int8_model(model, None, "auto", "cpu") is None  # nothing calibrated yet: fp32
+    with pytest.raises(ModelError, match="trainer calibrate"):
+        choose_int8_model(model, None, "int8", "cpu")
+    shutil.copy(tiny_model[0], tmp_path / "model_int8.onnx")  # stands in for a calibrated model
+    assert choose_int8_model(model, None, "auto", "cpu") == tmp_path / "model_int8.onnx"
+    assert choose_int8_model(model, None, "fp32", "cpu") is None
+    with pytest.raises(ModelError, match="fp32"):
+        choose_int8_model(model, tmp_path / "model_int8.onnx", "fp32", "cpu")

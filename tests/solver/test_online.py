@@ -101,9 +101,9 @@ def test_lossless_every_frame_in_order_all_encodings(model, context):
             tolerance = {"f32": 1e-5, "f16": 2e-2, "pca": 1e-4}[encoding]
             np.testing.assert_allclose(decoded, want_vertices, atol=tolerance, err_msg=encoding)
             np.testing.assert_allclose([m.confidence for m in messages], want_confidence, rtol=1e-4)
-        # f16 must be the f32 result rounded, not a different solve
+        # f16 must be the published f32 result rounded, not a different solve
         f16 = np.stack([m.data for m in by_encoding["f16"]])
-        np.testing.assert_array_equal(f16, want_vertices.astype(np.float16))
+        np.testing.assert_array_equal(f16, np.stack([m.data for m in by_encoding["f32"]]).astype(np.float16))
         assert wait_until(lambda: node.stats_dict()["frames_solved"] == len(sent))
         stats = request(context, node.endpoints["control"], "stats").stats
         assert stats["frames_received"] == stats["frames_solved"] == len(sent)
