@@ -132,7 +132,7 @@ class CaptureNode:
             self.ready.set()  # sockets are up: a viewer sees heartbeats even while the camera is missing
             self._wait_for_source(source, live, preview)
             if source.ended or self.stop_event.is_set():
-                raise CaptureError(f"source {cfg.source} never delivered a frame", counts)
+                raise CaptureError(f"source {built.spec} never delivered a frame", counts)
             source_size = tuple(source.size)
             self.crop = resolve_crop(cfg.crop, cfg.model, cfg.actor, source.source.crop_hint, cfg.out_hw)
             check_against_source(self.crop, source_size)
@@ -152,7 +152,7 @@ class CaptureNode:
                         last_data_ns = time.monotonic_ns()
                     continue
                 if (frame.image.shape[1], frame.image.shape[0]) != source_size:
-                    raise CaptureError(f"source {cfg.source} changed frame size to {frame.image.shape[1]}x"
+                    raise CaptureError(f"source {built.spec} changed frame size to {frame.image.shape[1]}x"
                                        f"{frame.image.shape[0]} (was {source_size[0]}x{source_size[1]}); the crop no "
                                        f"longer applies, stopping", counts)
                 image = preprocess(frame.image, crop, self.crop.out_hw)
@@ -206,7 +206,7 @@ class CaptureNode:
         cfg = self.config
         raw_shape = first.image.shape if cfg.raw else None
         if cfg.raw and first.image.dtype.itemsize != 1:
-            raise CaptureError(f"--raw records 8-bit frames; {cfg.source} delivers {first.image.dtype}")
+            raise CaptureError(f"--raw records 8-bit frames; {source.source.spec} delivers {first.image.dtype}")
         meta = {"source": source.source.spec, "crop_origin": self.crop.origin, "timecode_mode": cfg.timecode.mode,
                 "timecode_rate": f"{cfg.timecode.rate[0]}/{cfg.timecode.rate[1]}"}
         take = TakeWriter(cfg.take, crop=self.crop.crop.as_tuple(), source_size=source.size, fps=source.fps,

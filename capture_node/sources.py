@@ -180,9 +180,9 @@ class FileSource(Source):
 
     kind = "file"
 
-    def __init__(self, path, realtime: bool = True, fps: float | None = None, loop: bool = False):
+    def __init__(self, path, realtime: bool = True, fps: float | None = None):
         super().__init__(str(path))
-        self.path, self.realtime, self.fps_override, self.loop = path, realtime, fps, loop
+        self.path, self.realtime, self.fps_override = path, realtime, fps
         self._media = None
         self._frames = None
         self._index = 0
@@ -197,19 +197,21 @@ class FileSource(Source):
     def open(self, resume_from: int = 0) -> "FileSource":
         try:
             self._media = self._open_media()
+            self._size = tuple(self._media.size)
+            self._fps = float(self.fps_override or self._media.fps or 30.0)
+            self._frames = iter(self._media.iter())
+            # A reconnected recording carries on where it stopped. Decoding up to there, not seeking:
+            # a seek in a long-GOP video can land near, not on, the frame.
+            for _ in range(resume_from):
+                next(self._frames)
+        except StopIteration:
+            raise SourceError(f"{self.path}: has fewer than the {resume_from} frames already delivered") from None
         except (OSError, ValueError, RuntimeError) as error:
             if isinstance(error, SourceError | SourceConfigError):
                 raise
             raise SourceError(f"{self.path}: cannot open: {error}") from error
-        self._size = tuple(self._media.size)
-        self._fps = float(self.fps_override or self._media.fps or 30.0)
-        self._frames = iter(self._media.iter())
-        self._index = 0
+        self._index = resume_from
         self._pacer = Pacer(self._fps, self.realtime)
-        for _ in range(resume_from):
-            if next(self._frames, None) is None:
-                break
-            self._index += 1
         return self
 
     def read(self) -> SourceFrame | None:
@@ -220,13 +222,7 @@ class FileSource(Source):
         except (OSError, ValueError, RuntimeError) as error:
             raise SourceError(f"{self.path}: decoding frame {self._index} failed: {error}") from error
         if image is None:
-            if not self.loop:
-                return None
-            self.close()
-            self.open()
-            image = next(self._frames, None)
-            if image is None:
-                return None
+            return None
         self._pacer.wait(self._index)
         t_cap, t_wall = _now()
         self._index += 1
