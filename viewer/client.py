@@ -252,7 +252,9 @@ class StreamClient:
     def _pick_encoding(self, reply: protocol.DescribeReply) -> str:
         if self.encoding_choice != "auto":
             return self.encoding_choice
-        offered = [e for e in ENCODING_PREFERENCE if e in reply.encodings]
+        # DescribeReply.encodings lists the topics ("verts/f16"); bare names are accepted too.
+        published = {e.removeprefix("verts/") for e in reply.encodings}
+        offered = [e for e in ENCODING_PREFERENCE if e in published]
         return offered[0] if offered else "f32"
 
     def _subscribe(self, encoding: str | None) -> None:

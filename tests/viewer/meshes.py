@@ -38,7 +38,7 @@ def pca_model(rest: np.ndarray, k: int = 4, seed: int = 0) -> tuple[np.ndarray, 
     return np.asarray(rows, np.float32), rest.ravel().astype(np.float32)
 
 
-def describe_reply(rest, triangles, model_id="synthetic-jaw", encodings=("f32",), basis=None, mean=None):
+def describe_reply(rest, triangles, model_id="synthetic-jaw", encodings=("verts/f32",), basis=None, mean=None):
     if basis is None:
         basis, mean = pca_model(rest)
     header = protocol.Header(stream=1, seq=0, t_capture_ns=0)

@@ -109,7 +109,7 @@ def test_bad_and_mismatched_messages_are_skipped_and_counted(mesh):
 
 def test_f16_and_pca_streams_decode_to_vertices(mesh):
     rest, triangles = mesh
-    reply = describe_reply(rest, triangles, encodings=("pca",))
+    reply = describe_reply(rest, triangles, encodings=("verts/pca",))
     solver = SolverDouble(reply)
     try:
         with StreamClient(solver.pub_endpoint, solver.control_endpoint) as client:
