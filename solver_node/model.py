@@ -62,6 +62,29 @@ def resolve_providers(provider: str) -> list[str]:
     return chosen
 
 
+def provider_entries(providers: list[str], model_path: Path, max_batch: int = 256) -> list:
+    """Providers with their options. TensorRT builds an engine per input-shape profile, which takes minutes:
+    it is cached beside the model (keyed by the model file) and covers batch 1..max_batch in one profile,
+    with fp16 on (the network's outputs are cm-scale vertex positions; fp16 keeps them well under 0.1 mm)."""
+    entries = []
+    for name in providers:
+        if name == PROVIDER_NAMES["tensorrt"]:
+            meta = ort.InferenceSession(str(model_path), providers=["CPUExecutionProvider"]).get_inputs()[0].shape
+            h, w = meta[2], meta[3]
+            cache = model_path.with_name(model_path.name + ".trt-cache")
+            entries.append((name, {"trt_fp16_enable": True, "trt_engine_cache_enable": True,
+                                   "trt_engine_cache_path": str(cache), "trt_timing_cache_enable": True,
+                                   "trt_profile_min_shapes": f"{INPUT_NAME}:1x1x{h}x{w}",
+                                   "trt_profile_opt_shapes": f"{INPUT_NAME}:1x1x{h}x{w}",
+                                   "trt_profile_max_shapes": f"{INPUT_NAME}:{max_batch}x1x{h}x{w}"}))
+        elif name == PROVIDER_NAMES["cuda"]:
+            # Exhaustive cuDNN search once per shape beats the heuristic for a fixed conv stack.
+            entries.append((name, {"cudnn_conv_algo_search": "EXHAUSTIVE", "do_copy_in_default_stream": True}))
+        else:
+            entries.append(name)
+    return entries
+
+
 @dataclass
 class SessionTuning:
     """CPU session settings. Defaults are what measured fastest on the project's machines."""
@@ -109,7 +132,7 @@ class SolverModel:
             raise ModelError(f"{run_path}: no such model file")
         try:
             self.session = ort.InferenceSession(str(run_path), sess_options=self.tuning.session_options(),
-                                                providers=self.providers)
+                                                providers=provider_entries(self.providers, run_path))
         except Exception as error:  # onnxruntime raises its own exception types for bad files
             raise ModelError(f"{run_path}: onnxruntime cannot load the model ({type(error).__name__}: {error})") \
                 from None

@@ -130,3 +130,15 @@ def test_int8_choice(tiny_model, tmp_path):
     assert choose_int8_model(model, None, "fp32", "cpu") is None
     with pytest.raises(ModelError, match="fp32"):
         choose_int8_model(model, tmp_path / "model_int8.onnx", "fp32", "cpu")
+
+
+def test_gpu_provider_options_are_complete(tiny_model):
+    from solver_node.model import PROVIDER_NAMES, provider_entries
+
+    entries = provider_entries([PROVIDER_NAMES["tensorrt"], PROVIDER_NAMES["cuda"], PROVIDER_NAMES["cpu"]],
+                               tiny_model[0], max_batch=64)
+    (trt, trt_options), (cuda, _), cpu = entries
+    assert (trt, cuda, cpu) == ("TensorrtExecutionProvider", "CUDAExecutionProvider", "CPUExecutionProvider")
+    assert trt_options["trt_profile_min_shapes"] == "image:1x1x60x80"
+    assert trt_options["trt_profile_max_shapes"] == "image:64x1x60x80"
+    assert trt_options["trt_engine_cache_path"].endswith("model.onnx.trt-cache")
