@@ -82,6 +82,23 @@ def open_window(backend: str, size: tuple[int, int], title: str = "facecap viewe
     return window
 
 
+def bind_controls(window, live: LiveView, keys=None) -> None:
+    """Map keys and mouse onto LiveView controls; `keys` defaults to the window library's key constants."""
+    keys = keys or window.keys
+    actions = {keys.W: lambda: setattr(live.toggles, "wireframe", not live.toggles.wireframe),
+               keys.G: lambda: setattr(live.toggles, "overlay", not live.toggles.overlay),
+               keys.H: lambda: setattr(live.toggles, "heat", not live.toggles.heat),
+               keys.R: live.reset_view, keys.Q: window.close, keys.ESCAPE: window.close}
+
+    def on_key(key, action, modifiers):
+        if action == keys.ACTION_PRESS and key in actions:
+            actions[key]()
+
+    window.key_event_func = on_key
+    window.mouse_drag_event_func = lambda x, y, dx, dy: live.orbit(-dx * ORBIT_DEG_PER_PX, dy * ORBIT_DEG_PER_PX)
+    window.mouse_scroll_event_func = lambda x_offset, y_offset: live.zoom(ZOOM_PER_SCROLL ** y_offset)
+
+
 def run_window(client: StreamClient, *, backend: str = "glfw", size: tuple[int, int] = (640, 480),
                reference: Reference | None = None, heat_max_mm: float = 3.0, confidence_warn: float = 1.0,
                toggles: ViewToggles | None = None, yaw_deg: float = 0.0, pitch_deg: float = 0.0,
@@ -95,25 +112,7 @@ def run_window(client: StreamClient, *, backend: str = "glfw", size: tuple[int, 
                     confidence_warn=confidence_warn, yaw_deg=yaw_deg, pitch_deg=pitch_deg, samples=samples)
     live.toggles = toggles or ViewToggles()
     blitter = PictureBlitter(window.ctx)
-    keys = window.keys
-
-    def on_key(key, action, modifiers):
-        if action != keys.ACTION_PRESS:
-            return
-        if key == keys.W:
-            live.toggles.wireframe = not live.toggles.wireframe
-        elif key == keys.G:
-            live.toggles.overlay = not live.toggles.overlay
-        elif key == keys.H:
-            live.toggles.heat = not live.toggles.heat
-        elif key == keys.R:
-            live.reset_view()
-        elif key in (keys.Q, keys.ESCAPE):
-            window.close()
-
-    window.key_event_func = on_key
-    window.mouse_drag_event_func = lambda x, y, dx, dy: live.orbit(-dx * ORBIT_DEG_PER_PX, dy * ORBIT_DEG_PER_PX)
-    window.mouse_scroll_event_func = lambda x_off, y_off: live.zoom(ZOOM_PER_SCROLL ** y_off)
+    bind_controls(window, live)
     started = time.monotonic()
     try:
         while not window.is_closing:

@@ -91,3 +91,39 @@ def test_hud_warns_on_low_confidence_and_shows_fps_and_latency():
         live.release()
         client.close()
         solver.close()
+
+
+def test_window_controls_toggle_orbit_zoom_reset_and_quit():
+    from moderngl_window.context.glfw.keys import Keys  # real key codes; the headless window has none
+
+    from viewer.window import bind_controls, open_window
+
+    rest, triangles = face_mesh()
+    solver = SolverDouble(describe_reply(rest, triangles))
+    client = StreamClient(solver.pub_endpoint, solver.control_endpoint)
+    window = open_window("headless", (160, 120))
+    live = LiveView(client, 160, 120, ctx=window.ctx)
+    try:
+        tick_until(live, lambda: live.frames_shown >= 1, lambda: solver.publish(rest))
+        bind_controls(window, live, keys=Keys)
+        start = live.view
+        window.key_event_func(Keys.W, Keys.ACTION_PRESS, None)
+        window.key_event_func(Keys.H, Keys.ACTION_RELEASE, None)  # releases do nothing
+        assert live.toggles.wireframe and live.toggles.heat
+        window.mouse_drag_event_func(80, 60, 25, -10)
+        window.mouse_scroll_event_func(0, 2)
+        assert live.view.yaw_deg == (start.yaw_deg - 25 * 0.4) % 360 and live.view.pitch_deg == -4.0
+        assert abs(live.view.zoom - 1.21) < 1e-9
+        wire = live.tick(10)
+        window.key_event_func(Keys.R, Keys.ACTION_PRESS, None)
+        assert live.view == start
+        window.key_event_func(Keys.W, Keys.ACTION_PRESS, None)
+        plain = live.tick(10)
+        assert np.abs(wire.astype(int) - plain.astype(int)).max() > 50  # orbit + wireframe changed the pixels
+        window.key_event_func(Keys.ESCAPE, Keys.ACTION_PRESS, None)
+        assert window.is_closing
+    finally:
+        live.release()
+        window.destroy()
+        client.close()
+        solver.close()
