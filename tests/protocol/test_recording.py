@@ -8,6 +8,7 @@ import sys
 import textwrap
 import threading
 import time
+from pathlib import Path
 
 import pytest
 from click.testing import CliRunner
@@ -16,6 +17,8 @@ from protocol import encode
 from protocol.recording import RecordingError, RecordingReader, RecordingWriter, cli, record, replay
 from protocol.sockets import Publisher, Subscriber
 from tests.protocol.helpers import vertex_frame, wait_joined
+
+REPO_ROOT = Path(__file__).resolve().parents[2]
 
 
 def _write(path, count, start=0):
@@ -76,7 +79,7 @@ def test_recorder_killed_mid_write_leaves_a_readable_file(tmp_path):
                 if seq == 5:
                     print("writing", flush=True)
     """)
-    proc = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, cwd=os.getcwd())
+    proc = subprocess.Popen([sys.executable, "-c", script], stdout=subprocess.PIPE, cwd=REPO_ROOT)
     assert proc.stdout.readline().strip() == b"writing"
     time.sleep(0.2)
     proc.send_signal(signal.SIGKILL)
