@@ -292,3 +292,26 @@ def test_curve_secured_node_refuses_unknown_clients(model, context, tmp_path):
     finally:
         node.stop()
         pusher.close()
+
+
+def test_lossless_subscriber_solves_every_frame_in_order(model, context):
+    from protocol.sockets import Publisher
+
+    publisher = Publisher("tcp://127.0.0.1:*", context=context, sndhwm=0)
+    node = start_node(model, context, publisher.endpoint, lossless=True, max_batch=4)
+    try:
+        verts = ready_subscriber(context, node, ["verts/f32"])
+        image = random_images(1, INPUT_HW)[0]
+        probe = 0
+        while not collect(verts, 1, timeout_s=0.05):  # until the node's subscription has joined
+            publisher.send(make_frame(probe, image))
+            probe += 1
+        wait_until(lambda: not collect(verts, 1, timeout_s=0.05), 2)
+        first = probe + 10
+        for seq in range(first, first + 150):
+            publisher.send(make_frame(seq, image))
+        got = collect(verts, 150)
+        assert [m.source_seq for m in got] == list(range(first, first + 150))
+    finally:
+        node.stop()
+        publisher.close()
