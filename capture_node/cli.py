@@ -67,6 +67,17 @@ def _load_config(ctx: click.Context, _param, value):
     return path
 
 
+def parse_size(text: str) -> tuple[int, int]:
+    """"1920x1080" (width x height, pixels) -> (1920, 1080)."""
+    try:
+        width, height = (int(v) for v in str(text).lower().split("x"))
+    except ValueError:
+        raise click.BadParameter(f"{text!r}: expected WIDTHxHEIGHT in pixels, such as 1920x1080") from None
+    if width <= 0 or height <= 0:
+        raise click.BadParameter(f"{text!r}: width and height must be > 0")
+    return width, height
+
+
 def _source_options(function):
     options = [
         click.option("--config", type=click.Path(exists=True, dir_okay=False), callback=_load_config, is_eager=True,
@@ -81,6 +92,10 @@ def _source_options(function):
                      help="Network input size (default: the model's, else 240x320)."),
         click.option("--fps", type=click.FloatRange(min=0.1), default=None,
                      help="Override the source's frame rate (image sequences carry none; default 30)."),
+        click.option("--camera-size", default=None, metavar="WxH",
+                     help="Camera mode to ask for (cam:, URLs, oak:; default: the camera's own, OAK 1920x1080)."),
+        click.option("--rotate", type=click.Choice(["0", "90", "180", "270"]), default="0",
+                     help="Turn every source frame clockwise first (a head-cam mounted on its side)."),
     ]
     for option in reversed(options):
         function = option(function)
@@ -118,13 +133,14 @@ def main():
 @click.option("--curve-clients", type=click.Path(), default=None, metavar="PATH",
               help="CURVE: public keys (a .key file or a folder of them) allowed to connect.")
 @click.option("--progress/--no-progress", default=True, help="Show a tqdm status line.")
-def run_command(source, crop, model, actor, out_hw, fps, publish, preview, preview_hz, preview_width, lossless, take,
+def run_command(source, crop, model, actor, out_hw, fps, camera_size, rotate, publish, preview, preview_hz, preview_width, lossless, take,
                 raw, realtime, frames, tc_mode, tc_start, tc_rate, segment_frames, drain_s, heartbeat_s, curve_secret,
                 curve_clients, progress):
     """Capture: source -> preprocess -> take + solver + preview, printing frames captured/published/recorded."""
     try:
         timecode = TimecodeSettings(mode="start" if tc_start else tc_mode, rate=parse_rate(tc_rate), start=tc_start)
         out_hw = parse_hw(out_hw) if out_hw else None
+        camera_size = parse_size(camera_size) if camera_size else None
     except ValueError as error:  # ProtocolError and CropConfigError are ValueErrors too
         raise click.BadParameter(str(error)) from None
     curve = None
@@ -137,7 +153,8 @@ def run_command(source, crop, model, actor, out_hw, fps, publish, preview, previ
             curve = CurveServer.from_files(curve_secret, curve_clients)
         except CurveError as error:
             raise click.BadParameter(str(error)) from None
-    config = CaptureConfig(source=source, realtime=realtime, fps=fps, crop=crop, model=model, actor=actor,
+    config = CaptureConfig(source=source, realtime=realtime, fps=fps, camera_size=camera_size, rotate_deg=int(rotate),
+                           crop=crop, model=model, actor=actor,
                            out_hw=out_hw, publish=publish or None, preview=preview or None, preview_hz=preview_hz,
                            preview_width_px=preview_width, lossless=lossless or None, take=take, raw=raw,
                            frames=frames, timecode=timecode, heartbeat_s=heartbeat_s, drain_s=drain_s,
@@ -194,10 +211,11 @@ def run_command(source, crop, model, actor, out_hw, fps, publish, preview, previ
 @click.option("--out", "out_path", type=click.Path(dir_okay=False), default="check-crop.png",
               help="PNG to write: the source frame with the rectangle, and the network input beside it.")
 @click.option("--frame", "frame_index", type=click.IntRange(min=0), default=0, help="Which frame of the source.")
-def check_crop_command(source, crop, model, actor, out_hw, fps, out_path, frame_index):
+def check_crop_command(source, crop, model, actor, out_hw, fps, camera_size, rotate, out_path, frame_index):
     """Write a PNG showing the crop rectangle on a source frame and the preprocessed crop beside it."""
     try:
-        src = open_source(source, realtime=False, fps=fps)
+        src = open_source(source, realtime=False, fps=fps, camera_size=parse_size(camera_size) if camera_size else None,
+                          rotate_deg=int(rotate))
         src.open()
         try:
             frame = None

@@ -134,8 +134,12 @@ def crop_picture(source_bgr: np.ndarray, crop: Crop, out_hw: tuple[int, int], la
     gap = np.full((height, CHECK_GAP_PX, 3), 40, np.uint8)
     panels = np.hstack([left, gap, right])
     # Captions go in a band above the pictures: over the footage they would hide what is being checked.
+    crop_aspect, input_aspect = crop.w / crop.h, out_hw[1] / out_hw[0]
+    # Not an error (training saw the same stretch), but an operator setting up a crop should know.
+    stretch = f"  |  stretched: crop w/h {crop_aspect:.2f}, input {input_aspect:.2f}" \
+        if abs(crop_aspect / input_aspect - 1) > 0.02 else ""
     lines = [t for t in (f"source {image.shape[1]}x{image.shape[0]}, crop x,y,w,h = {crop}  |  network input "
-                         f"{out_hw[0]}x{out_hw[1]} gray, shown x{scale:.2f}", label) if t]
+                         f"{out_hw[0]}x{out_hw[1]} gray, shown x{scale:.2f}{stretch}", label) if t]
     font_scale = float(np.clip(panels.shape[1] / 1400, 0.4, 1.2))
     line_px = round(26 * font_scale) + 6
     band = np.full((line_px * len(lines) + 8, panels.shape[1], 3), 24, np.uint8)

@@ -38,6 +38,8 @@ class CaptureConfig:
     source: "str | Source"  # a --source spec, or a Source built by the caller
     realtime: bool = True
     fps: float | None = None  # override a source's rate (image sequences carry none)
+    camera_size: tuple[int, int] | None = None  # (w, h) mode to ask a camera for
+    rotate_deg: int = 0  # turn every source frame clockwise first (a camera mounted on its side)
     crop: str | None = None
     model: str | None = None
     actor: str | None = None
@@ -111,8 +113,9 @@ class CaptureNode:
         if cfg.take and Path(cfg.take).exists() and any(Path(cfg.take).iterdir()):
             raise CaptureError(f"take {cfg.take}: directory exists and is not empty; a take is never overwritten, "
                                f"choose a new take name", counts)
-        built = open_source(cfg.source, realtime=cfg.realtime, fps=cfg.fps) if isinstance(cfg.source, str) \
-            else cfg.source
+        built = cfg.source if not isinstance(cfg.source, str) else \
+            open_source(cfg.source, realtime=cfg.realtime, fps=cfg.fps, camera_size=cfg.camera_size,
+                        rotate_deg=cfg.rotate_deg)
         source = ReconnectingSource(built,
                                     on_event=self._source_event, backoff_s=cfg.backoff_s,
                                     max_failures=cfg.max_source_failures)

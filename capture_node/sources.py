@@ -319,13 +319,17 @@ class _DaiQueueSource(Source):
             self._pipeline = None
 
 
+OAK_DEFAULT_SIZE = (1920, 1080)  # a mode every OAK colour sensor offers; ask for others with --camera-size
+
+
 class OakSource(_DaiQueueSource):
     """A live OAK camera: a device pipeline with the colour camera (CAM_A) streaming BGR frames."""
 
     live = True
     kind = "oak"
 
-    def __init__(self, device_id: str | None = None, width: int = 1600, height: int = 1200, fps: float = 30.0):
+    def __init__(self, device_id: str | None = None, width: int = OAK_DEFAULT_SIZE[0],
+                 height: int = OAK_DEFAULT_SIZE[1], fps: float = 30.0):
         super().__init__(f"oak:{device_id or ''}")
         self.device_id, self.want = device_id or None, (width, height, float(fps))
 
@@ -431,6 +435,35 @@ class OakReplaySource(_DaiQueueSource):
                 raise SourceError(f"{self.spec}: frame {frame.index} is {frame.image.shape[1]}x"
                                   f"{frame.image.shape[0]}, expected {self._size[0]}x{self._size[1]}")
             return frame
+
+
+class RotatedSource(Source):
+    """Any source, every frame turned by 90, 180 or 270 degrees clockwise."""
+
+    _CODES = {90: cv2.ROTATE_90_CLOCKWISE, 180: cv2.ROTATE_180, 270: cv2.ROTATE_90_COUNTERCLOCKWISE}
+
+    def __init__(self, inner: Source, degrees: int):
+        if degrees not in self._CODES:
+            raise SourceConfigError(f"--rotate {degrees}: expected 0, 90, 180 or 270 (degrees clockwise)")
+        super().__init__(f"{inner.spec} (rotated {degrees})")
+        self.inner, self.degrees = inner, degrees
+        self.live, self.kind, self.crop_hint = inner.live, inner.kind, inner.crop_hint
+
+    def open(self, resume_from: int = 0) -> "RotatedSource":
+        self.inner.open(resume_from)
+        width, height = self.inner.size
+        self._size = (height, width) if self.degrees in (90, 270) else (width, height)
+        self._fps = self.inner.fps
+        return self
+
+    def read(self) -> SourceFrame | None:
+        frame = self.inner.read()
+        if frame is not None:
+            frame.image = cv2.rotate(frame.image, self._CODES[self.degrees])
+        return frame
+
+    def close(self) -> None:
+        self.inner.close()
 
 
 # --- resilience ---------------------------------------------------------------------------------
@@ -555,19 +588,31 @@ SOURCE_SPEC_HELP = ("cam:N (OpenCV device), a video file, rtsp://... (stream), i
                     "(OAK camera), oak-replay:FILE (depthai host replay, no device), synth:ACTOR_DIR[:SHOT]")
 
 
-def open_source(spec: str, realtime: bool = True, fps: float | None = None) -> Source:
-    """Build (not open) the source a --source spec names; unknown or impossible specs raise SourceConfigError."""
-    spec = str(spec)
+def open_source(spec: str, realtime: bool = True, fps: float | None = None, camera_size=None,
+                rotate_deg: int = 0) -> Source:
+    """Build (not open) the source a --source spec names; unknown or impossible specs raise SourceConfigError.
+
+    camera_size (w, h) asks a camera for that mode; rotate_deg turns every frame (a head-cam mounted on
+    its side) before anything else sees it, so size, crop and recorded raw frames are all upright.
+    """
+    source = _build_source(str(spec), realtime, fps, camera_size)
+    if rotate_deg:
+        source = RotatedSource(source, rotate_deg)
+    return source
+
+
+def _build_source(spec: str, realtime: bool, fps: float | None, camera_size) -> Source:
+    width, height = camera_size or (None, None)
     if spec.startswith("cam:"):
         try:
             index = int(spec[4:])
         except ValueError:
             raise SourceConfigError(f"--source {spec!r}: expected cam:N with a device index") from None
-        return CameraSource(index, fps=fps)
+        return CameraSource(index, width, height, fps=fps)
     if spec.startswith(LIVE_URL_SCHEMES):
-        return CameraSource(spec, fps=fps)
+        return CameraSource(spec, width, height, fps=fps)
     if spec == "oak" or spec.startswith("oak:"):
-        return OakSource(spec[4:] or None, fps=fps or 30.0)
+        return OakSource(spec[4:] or None, width or OAK_DEFAULT_SIZE[0], height or OAK_DEFAULT_SIZE[1], fps or 30.0)
     if spec.startswith("oak-replay:"):
         return OakReplaySource(spec[len("oak-replay:"):], realtime=realtime, fps=fps)
     if spec.startswith("images:"):

@@ -179,3 +179,14 @@ def test_backoff_grows_while_the_source_stays_missing(tmp_path):
     write_video(tmp_path / "later.mkv", frames=3, size=SIZE)
     assert source.open(timeout_s=2)
     assert [source.read().index for _ in range(3)] == [0, 1, 2]
+
+
+def test_rotated_source_turns_frames_and_size(tmp_path):
+    video = write_video(tmp_path / "a.mkv", frames=3, size=SIZE)
+    with open_source(str(video), realtime=False, rotate_deg=90) as source:
+        assert source.size == (SIZE[1], SIZE[0])
+        frames = list(source)
+    assert [f.index for f in frames] == [0, 1, 2]
+    assert all(np.array_equal(f.image, np.rot90(frame_image(f.index, SIZE), k=-1)) for f in frames)
+    with pytest.raises(SourceConfigError, match="--rotate 45"):
+        open_source(str(video), rotate_deg=45)
