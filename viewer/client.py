@@ -286,14 +286,18 @@ class StreamClient:
             wait_ms = 0 if newest is not None else int(min(max(0, deadline - now) // 1_000_000, 10))
             message = self._sub.recv(wait_ms)
             self._note_socket_error()
+            newest_message = None
             while message is not None:
-                frame = self._handle(message, time.monotonic_ns())
-                if frame is not None:
-                    if newest is not None:
+                received_ns = time.monotonic_ns()
+                if self._accept(message, received_ns):
+                    if newest is not None or newest_message is not None:
                         self.counts.skipped += 1
-                    newest = frame
+                    newest_message = (message, received_ns)
                 message = self._sub.recv(0)
                 self._note_socket_error()
+            if newest_message is not None:
+                # Only the newest frame is decoded: a pca decode is a (K x 3V) product, wasted on skipped frames.
+                newest = self._decode(*newest_message) or newest
             if newest is not None or time.monotonic_ns() >= deadline:
                 break
         if newest is not None:
@@ -326,45 +330,48 @@ class StreamClient:
         self._stream = header.stream
         self._last_activity_ns = now_ns
 
-    def _handle(self, msg, now_ns: int) -> SolvedFrame | None:
+    def _accept(self, msg, now_ns: int) -> bool:
+        """Bookkeeping for one message; True for a vertex frame that fits the described model (cheap checks)."""
         if isinstance(msg, protocol.Heartbeat):
             self.counts.heartbeats += 1
             self.latest_heartbeat = msg
             self._note_stream(msg.header, now_ns)
-            return None
+            return False
         if not isinstance(msg, protocol.VertexFrame):
             self._own_errors += 1
-            return None
+            return False
         self._note_stream(msg.header, now_ns)
         if self._last_seq is not None and msg.header.seq <= self._last_seq:
-            return None  # a duplicate or a replayed old frame: never go back in time
+            return False  # a duplicate or a replayed old frame: never go back in time
         self._last_seq = msg.header.seq
-        return self._solve(msg, now_ns)
-
-    def _solve(self, msg: protocol.VertexFrame, now_ns: int) -> SolvedFrame | None:
         d = self.describe
         if d is None:
-            return None
+            return False
         if msg.topology_hash != d.topology_hash or (msg.encoding == "pca" and msg.model_id != d.model_id):
             if not self.describing:  # during a restart's re-describe this is expected, not an error
                 self.counts.mismatched += 1
                 self.last_error = (f"frame topology {msg.topology_hash} / model {msg.model_id} differs from the "
                                    f"described {d.topology_hash} / {d.model_id}; describing again")
                 self._ask_describe()
-            return None
+            return False
         if msg.model_id != d.model_id:
             self._ask_describe()  # same mesh, new model: still drawable, but the HUD must name it
-        try:
-            vertices = decode_vertices(msg, d)
-        except ValueError as error:
+        expected = (d.basis.shape[0],) if msg.encoding == "pca" else (d.rest.shape[0], 3)
+        if msg.data.shape != expected:
             self.counts.mismatched += 1
-            self.last_error = str(error)
-            return None
+            self.last_error = (f"verts/{msg.encoding} seq {msg.header.seq}: expected data of shape {list(expected)} "
+                               f"for model {d.model_id}, got {list(msg.data.shape)}")
+            return False
+        return True
+
+    def _decode(self, msg: protocol.VertexFrame, received_ns: int) -> SolvedFrame | None:
+        vertices = decode_vertices(msg, self.describe)
         if not np.isfinite(vertices).all():
             self.counts.mismatched += 1
-            self.last_error = f"frame seq {msg.header.seq}: non-finite vertex positions"
+            self.last_error = f"verts/{msg.encoding} seq {msg.header.seq}: non-finite vertex positions"
             return None
-        return SolvedFrame(vertices, msg, now_ns, latency_ms(msg.header, now_ns, time.time_ns()), msg.model_id)
+        return SolvedFrame(vertices, msg, received_ns, latency_ms(msg.header, received_ns, time.time_ns()),
+                           msg.model_id)
 
     def _drain_preview(self) -> None:
         if self._preview is None:

@@ -101,7 +101,7 @@ def test_bad_and_mismatched_messages_are_skipped_and_counted(mesh):
             solver.publish(target)
             frame = poll_until(client, lambda: client.counts.frames > before)
             assert client.counts.decode_errors == 1 and client.counts.mismatched == 1
-            assert "expected (1280, 3)" in client.last_error
+            assert "expected data of shape [1280, 3]" in client.last_error
             np.testing.assert_array_equal(frame.vertices, target)
     finally:
         solver.close()
@@ -182,3 +182,21 @@ def test_unknown_encoding_is_refused():
     with pytest.raises(ValueError, match="encoding"):
         StreamClient("tcp://127.0.0.1:1", "tcp://127.0.0.1:2", encoding="f64")
 
+
+
+def test_a_frame_with_non_finite_vertices_is_counted_and_never_shown(mesh):
+    rest, triangles = mesh
+    solver = SolverDouble(describe_reply(rest, triangles))
+    try:
+        with StreamClient(solver.pub_endpoint, solver.control_endpoint) as client:
+            poll_until(client, lambda: client.counts.frames > 0, lambda: solver.publish(rest))
+            while client.poll(50) is not None:
+                pass
+            broken = rest.copy()
+            broken[7] = np.nan
+            solver.publish(broken)
+            time.sleep(0.1)
+            assert client.poll(100) is None
+            assert client.counts.mismatched == 1 and "non-finite" in client.last_error
+    finally:
+        solver.close()
