@@ -539,10 +539,85 @@ int decode_records(const std::string& path) {
   return offset == data.size() ? 0 : 1;
 }
 
+// Not a ctest suite (timings do not belong in tests): decode + decode_vertices cost per message at
+// the production size, V = 5000 and K = 160, printed against a memcpy of the same payload.
+std::vector<std::uint8_t> pack_verts(const std::string& encoding, std::size_t count, std::size_t itemsize,
+                                     const std::vector<std::uint64_t>& shape) {
+  msgpack::sbuffer buf;
+  msgpack::packer<msgpack::sbuffer> pk(buf);
+  pk.pack_map(3);
+  pk.pack(std::string_view("topic"));
+  pk.pack("verts/" + encoding);
+  pk.pack(std::string_view("hdr"));
+  facecap::detail::pack_header(pk, facecap::Header{});
+  pk.pack(std::string_view("body"));
+  pk.pack_map(8);
+  pk.pack(std::string_view("data"));
+  pk.pack_map(3);
+  pk.pack(std::string_view("dtype"));
+  pk.pack(encoding == "f16" ? std::string_view("f16") : std::string_view("f32"));
+  pk.pack(std::string_view("shape"));
+  pk.pack(shape);
+  pk.pack(std::string_view("data"));
+  std::vector<char> payload(count * itemsize, 0x3c);
+  pk.pack_bin(static_cast<std::uint32_t>(payload.size()));
+  pk.pack_bin_body(payload.data(), static_cast<std::uint32_t>(payload.size()));
+  for (const char* key : {"solve_ns", "t_pub_ns", "src_stream", "src_seq"}) {
+    pk.pack(std::string_view(key));
+    pk.pack_uint64(1);
+  }
+  pk.pack(std::string_view("model"));
+  pk.pack(std::string_view("m"));
+  pk.pack(std::string_view("topo"));
+  pk.pack(std::string_view("0000000000000000"));
+  pk.pack(std::string_view("conf"));
+  pk.pack_nil();
+  const auto* p = reinterpret_cast<const std::uint8_t*>(buf.data());
+  return std::vector<std::uint8_t>(p, p + buf.size());
+}
+
+int bench() {
+  const std::size_t v = 5000, k = 160;
+  facecap::PcaBasis pca;
+  pca.topology_hash = "0000000000000000";
+  pca.components = k;
+  pca.values = 3 * v;
+  pca.basis.assign(k * 3 * v, 0.01f);
+  pca.mean.assign(3 * v, 1.0f);
+  struct Case { std::string name; std::vector<std::uint8_t> bytes; };
+  const std::vector<Case> cases = {{"f32", pack_verts("f32", 3 * v, 4, {v, 3})},
+                                   {"f16", pack_verts("f16", 3 * v, 2, {v, 3})},
+                                   {"pca", pack_verts("pca", k, 4, {k})}};
+  std::vector<float> out;
+  std::printf("%-4s %10s %14s %14s %10s\n", "enc", "bytes", "decode us", "memcpy us", "ratio");
+  std::printf("(decode = facecap::decode + decode_vertices, V = 5000, K = 160; memcpy of the bytes it must read)\n");
+  for (const auto& c : cases) {
+    auto time_us = [](int reps, const std::function<void()>& f) {
+      const std::int64_t t0 = facecap::monotonic_ns();
+      for (int i = 0; i < reps; ++i) f();
+      return static_cast<double>(facecap::monotonic_ns() - t0) / 1e3 / reps;
+    };
+    const int reps = c.name == "pca" ? 200 : 2000;
+    const double decode_us = time_us(reps, [&] {
+      const auto frame = std::get<facecap::VertexFrame>(facecap::decode(c.bytes));
+      facecap::decode_vertices(frame, out, &pca);
+    });
+    // Reference: copying what the decoder must read, the message (f32, f16) or the 9.6 MB basis (pca).
+    const auto* src = c.name == "pca" ? reinterpret_cast<const std::uint8_t*>(pca.basis.data()) : c.bytes.data();
+    const std::size_t n = c.name == "pca" ? pca.basis.size() * sizeof(float) : c.bytes.size();
+    std::vector<std::uint8_t> copy(n);
+    const double memcpy_us = time_us(reps, [&] { std::memcpy(copy.data(), src, n); });
+    std::printf("%-4s %10zu %14.2f %14.2f %10.1f\n", c.name.c_str(), c.bytes.size(), decode_us, memcpy_us,
+                decode_us / memcpy_us);
+  }
+  return 0;
+}
+
 }  // namespace
 
 int main(int argc, char** argv) {
   if (argc == 3 && std::string(argv[1]) == "decode-records") return decode_records(argv[2]);
+  if (argc == 2 && std::string(argv[1]) == "bench") return bench();
   const std::map<std::string, std::function<void()>> suites = {
       {"vectors", suite_vectors}, {"requests", suite_requests}, {"prefix", suite_prefix},
       {"half", suite_half},       {"pca", suite_pca},           {"tracker", suite_tracker},
