@@ -141,6 +141,7 @@ class _Stream:
     file: object = None
     frames_in_segment: int = 0
     last_fsync_s: float = 0.0
+    unsynced: bool = False  # records written since the last fsync
 
     @property
     def payload_bytes(self) -> int:
@@ -158,6 +159,7 @@ class TakeWriter:
         writer.write(frame)            # protocol.Frame with the preprocessed image; raw=source_bgr optional
         writer.close()                 # drains the queue, fsyncs, marks the manifest closed
 
+    `write()` keeps a reference to the arrays until they are on disk: never modify them afterwards.
     Errors from the writer thread (disk full, I/O error) are raised by the next `write()` and by `close()`.
     """
 
@@ -273,7 +275,11 @@ class TakeWriter:
     def _run(self) -> None:
         try:
             while True:
-                item = self._queue.get()
+                try:
+                    item = self._queue.get(timeout=self.fsync_interval_s)
+                except queue.Empty:
+                    self._fsync_due(force=True)  # the source paused: make what we have durable now
+                    continue
                 if item is None:
                     break
                 header, source_index, image, raw = item
@@ -287,22 +293,25 @@ class TakeWriter:
                     m["last_seq"] = header.seq
                     self._recorded += 1
                     self._lock.notify_all()
-                now = time.monotonic()
-                for s in self._streams.values():
-                    if s.file is not None and now - s.last_fsync_s >= self.fsync_interval_s:
-                        os.fsync(s.file.fileno())
-                        s.last_fsync_s = now
+                self._fsync_due()
             for s in self._streams.values():
                 self._close_segment(s)
             self._manifest["state"] = "closed"
             self._manifest["closed_wall_ns"] = time.time_ns()
             _write_json_atomic(self.dir / MANIFEST, self._manifest)
             (self.dir / RESERVE).unlink(missing_ok=True)
-        except OSError as error:
+        except Exception as error:  # OSError mostly; anything else must still end the take cleanly
             self._fail(error)
         finally:
             with self._lock:
                 self._lock.notify_all()
+
+    def _fsync_due(self, force: bool = False) -> None:
+        now = time.monotonic()
+        for s in self._streams.values():
+            if s.file is not None and s.unsynced and (force or now - s.last_fsync_s >= self.fsync_interval_s):
+                os.fsync(s.file.fileno())
+                s.last_fsync_s, s.unsynced = now, False
 
     def _append(self, kind: str, header: Header, source_index: int, image: np.ndarray) -> None:
         s = self._streams[kind]
@@ -317,6 +326,7 @@ class TakeWriter:
             self._truncate_to(s, start)
             raise
         s.frames_in_segment += 1
+        s.unsynced = True
         s.segments[-1]["frames"] = s.frames_in_segment
         s.segments[-1]["last_seq"] = header.seq
         if s.segments[-1]["first_seq"] is None:
@@ -353,9 +363,9 @@ class TakeWriter:
         except OSError:
             pass  # the reader drops a torn tail anyway
 
-    def _fail(self, error: OSError) -> None:
+    def _fail(self, error: Exception) -> None:
         recorded = self._recorded
-        if error.errno == errno.ENOSPC:
+        if getattr(error, "errno", None) == errno.ENOSPC:
             problem = DiskFullError(f"take {self.dir}: disk full after {recorded} frames ({error.strerror}); "
                                     f"recording stopped, the {recorded} frames recorded so far are intact. "
                                     f"Free space or record to another disk.")

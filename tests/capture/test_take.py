@@ -264,3 +264,19 @@ def test_take_md_layout_reads_a_record_without_the_reader(tmp_path):
     assert (seq, t_cap, t_wall, source_index) == (5, original.header.t_capture_ns, original.header.t_wall_ns, 55)
     assert Timecode(hours, minutes, seconds, tc_frames, num, den, bool(drop)) == original.header.timecode and has_tc
     assert np.array_equal(np.frombuffer(record[64:], np.uint8).reshape(HW), original.image)
+
+
+def test_frames_are_fsynced_within_the_interval_even_when_the_source_pauses(tmp_path, monkeypatch):
+    synced = []
+    real_fsync = os.fsync
+    monkeypatch.setattr(take_module.os, "fsync", lambda fd: (synced.append(fd), real_fsync(fd)))
+    writer = new_writer(tmp_path / "T", fsync_interval_s=0.1, frames_per_segment=100)
+    for i in range(3):
+        writer.write(make_frame(i))
+    assert writer.wait_recorded(3, timeout_s=5)
+    segment_fd = writer._streams["frames"].file.fileno()
+    deadline = time.monotonic() + 3
+    while segment_fd not in synced and time.monotonic() < deadline:
+        time.sleep(0.02)  # no more frames come: the writer must still make the three durable
+    assert segment_fd in synced
+    writer.close()
