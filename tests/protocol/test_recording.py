@@ -125,3 +125,37 @@ def test_info_command(tmp_path):
     result = CliRunner().invoke(cli, ["info", str(path)])
     assert result.exit_code == 0, result.output
     assert "3 records" in result.output and "verts/f32 3" in result.output
+
+
+def test_record_and_replay_commands(tmp_path):
+    out = tmp_path / "cli.fcrec"
+    config = tmp_path / "record.toml"
+    with Publisher("tcp://127.0.0.1:*") as pub:
+        config.write_text(f'endpoint = "{pub.endpoint}"\nseconds = 5.0\n')
+        stop = threading.Event()
+
+        def send():
+            seq = 0
+            while not stop.is_set():
+                pub.send(vertex_frame(seq))
+                seq += 1
+                time.sleep(0.01)
+
+        sender = threading.Thread(target=send)
+        sender.start()
+        try:
+            # --seconds on the command line overrides the config file's 5 s.
+            result = CliRunner().invoke(cli, ["record", str(out), "--config", str(config), "--seconds", "0.5"])
+        finally:
+            stop.set()
+            sender.join()
+    assert result.exit_code == 0, result.output
+    recorded = len(RecordingReader(out))
+    assert recorded > 5 and f"{recorded} messages" in result.output
+    result = CliRunner().invoke(cli, ["replay", str(out), "--bind", "tcp://127.0.0.1:*", "--speed", "0",
+                                      "--wait-s", "0"])
+    assert result.exit_code == 0 and f"sent {recorded} messages" in result.output, result.output
+    bad = tmp_path / "bad.toml"
+    bad.write_text("sekonds = 1\n")
+    result = CliRunner().invoke(cli, ["record", str(out), "--config", str(bad)])
+    assert result.exit_code != 0 and "unknown keys ['sekonds']" in result.output
