@@ -22,6 +22,10 @@ DEFAULT_CONTROL = "tcp://127.0.0.1:5561"
 
 
 def _load_config(ctx: click.Context, _param, value):
+    """Option defaults from TOML: top-level keys for `viewer`, a [strip] table for `viewer strip`.
+
+    Keys are the flag names (`heat-max-mm` or `heat_max_mm`); an unknown key is an error, not a silent no-op.
+    """
     if value is None:
         return None
     try:
@@ -31,9 +35,33 @@ def _load_config(ctx: click.Context, _param, value):
         raise click.BadParameter(f"{value}: cannot read ({error.strerror})") from None
     except tomllib.TOMLDecodeError as error:
         raise click.BadParameter(f"{value}: not valid TOML ({error})") from None
-    # Click's default_map: top-level keys feed this group's options, a [strip] table the subcommand.
-    ctx.default_map = {k.replace("-", "_") if not isinstance(v, dict) else k: v for k, v in data.items()}
+    if ctx.parent is not None:  # `viewer strip --config`: only the subcommand's table applies
+        ctx.default_map = _defaults_for(ctx.command, data.get(ctx.info_name, {}), value, ctx.info_name)
+        return value
+    group = ctx.command
+    top = {k: v for k, v in data.items() if not (isinstance(v, dict) and k in group.commands)}
+    defaults = _defaults_for(group, top, value, "")
+    for name, command in group.commands.items():
+        if isinstance(data.get(name), dict):
+            defaults[name] = _defaults_for(command, data[name], value, name)
+    ctx.default_map = defaults
     return value
+
+
+def _defaults_for(command: click.Command, table: dict, path, where: str) -> dict:
+    by_flag = {}
+    for param in command.params:
+        for flag in getattr(param, "opts", []):
+            key = flag.lstrip("-")
+            by_flag[key] = by_flag[key.replace("-", "_")] = param.name
+    defaults = {}
+    for key, item in table.items():
+        if key not in by_flag or key == "config":
+            section = f"[{where}] " if where else ""
+            raise click.BadParameter(f"{path}: {section}unknown key {key!r}; expected one of "
+                                     f"{sorted(k for k in by_flag if '_' not in k and k != 'config')}")
+        defaults[by_flag[key]] = item
+    return defaults
 
 
 def _parse_size(_ctx, _param, value: str) -> tuple[int, int]:

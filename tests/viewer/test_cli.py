@@ -237,3 +237,20 @@ def test_the_window_command_runs_on_the_headless_backend_and_explains_a_missing_
     no_display = CliRunner().invoke(main, ["--connect", "tcp://127.0.0.1:5794", "--control", "tcp://127.0.0.1:5795",
                                            "--window", "glfw"])
     assert no_display.exit_code == 1 and "use --screenshot" in no_display.output
+
+
+def test_strip_takes_its_options_from_the_config_table_and_unknown_keys_are_refused(tmp_path, mesh):
+    rest, triangles = mesh
+    write_obj(tmp_path / "mesh.obj", Mesh(rest, triangles))
+    write_pc2(tmp_path / "c.pc2", np.stack([open_jaw(rest, a) for a in (0, 10, 20)]))
+    config = tmp_path / "viewer.toml"
+    config.write_text(f'stale-ms = 500\n[strip]\nmesh = "{tmp_path / "mesh.obj"}"\nframes = 3\nsize = "80x100"\n')
+    for args in (["--config", str(config), "strip"], ["strip", "--config", str(config)]):
+        out = tmp_path / "s.png"
+        result = CliRunner().invoke(main, args + [str(tmp_path / "c.pc2"), "--out", str(out), "--frames", "2"])
+        assert result.exit_code == 0, result.output
+        assert read_rgb(out).shape == (100, 2 * 80 + 2, 3)  # size from the file, frames from the flag
+        out.unlink()
+    config.write_text("[strip]\nframe = 3\n")
+    result = CliRunner().invoke(main, ["--config", str(config), "strip", str(tmp_path / "c.pc2"), "--out", "x.png"])
+    assert result.exit_code == 2 and "[strip] unknown key 'frame'" in result.output
