@@ -239,7 +239,7 @@ void suite_vectors() {
     }
   }
   EXPECT(valid > 0 && invalid > 0, "manifest has " << valid << " valid and " << invalid << " invalid vectors");
-  std::cout << "vectors: " << valid << " valid decoded field for field, " << invalid << " invalid rejected" << std::endl;
+  if (!g_failures) std::cout << "vectors: " << valid << " valid decoded field for field, " << invalid << " invalid rejected" << std::endl;
 }
 
 void suite_requests() {
@@ -274,7 +274,7 @@ void suite_requests() {
   const auto back = std::get<facecap::Request>(facecap::decode(facecap::encode_request(req)));
   EXPECT(back.header.timecode && back.header.timecode->to_string() == "01:02:03;04", "timecode round trip");
   EXPECT(checked == 3, "found " << checked << " request vectors, expected describe, stats and ping");
-  std::cout << "requests: " << checked << " encoded byte for byte like the Python codec" << std::endl;
+  if (!g_failures) std::cout << "requests: " << checked << " encoded byte for byte like the Python codec" << std::endl;
 }
 
 void suite_prefix() {
@@ -292,7 +292,7 @@ void suite_prefix() {
   EXPECT(facecap::topic_prefix("verts/f32").compare(0, facecap::topic_prefix("verts/f3").size(),
                                                     facecap::topic_prefix("verts/f3")) != 0,
          "topic prefixes of different topics overlap");
-  std::cout << "prefix: " << checked << " valid vectors start with topic_prefix(topic)" << std::endl;
+  if (!g_failures) std::cout << "prefix: " << checked << " valid vectors start with topic_prefix(topic)" << std::endl;
 }
 
 // Independent reference for binary16: value = (-1)^s * 2^(e-15) * (1 + m/1024), subnormals 2^-14 * m/1024.
@@ -325,7 +325,7 @@ void suite_half() {
     }
   }
   EXPECT(nans == 2046, "NaN count " << nans);
-  std::cout << "half: all 65536 binary16 values widen exactly (NaN payloads kept)" << std::endl;
+  if (!g_failures) std::cout << "half: all 65536 binary16 values widen exactly (NaN payloads kept)" << std::endl;
 }
 
 void suite_pca() {
@@ -364,7 +364,7 @@ void suite_pca() {
   auto wide = std::get<facecap::VertexFrame>(facecap::decode(read_bytes(fs::path(g_vectors_dir) / "verts_pca.bin")));
   wide.topology_hash = describe.topology_hash;
   expect_error(wide, &basis, "body.data.shape");  // 160 coefficients against a 3-row basis
-  std::cout << "pca: mean + coeffs . basis, and refused without a matching describe" << std::endl;
+  if (!g_failures) std::cout << "pca: mean + coeffs . basis, and refused without a matching describe" << std::endl;
 }
 
 facecap::VertexFrame verts(std::uint64_t stream, std::uint64_t seq) {
@@ -405,7 +405,7 @@ void suite_tracker() {
   EXPECT(!t.stale(5 * s) && t.stale(7 * s), "stale after 3 s of silence");
   t.observe(heartbeat(9, 1), 10 * s);
   EXPECT(!t.stale(10 * s) && t.idle(10 * s), "heartbeats only: alive but idle");
-  std::cout << "tracker: gaps, heartbeats, regressions, restarts, version mismatches, staleness" << std::endl;
+  if (!g_failures) std::cout << "tracker: gaps, heartbeats, regressions, restarts, version mismatches, staleness" << std::endl;
 }
 
 // Mutated and truncated golden vectors: decode must return or throw ProtocolError, nothing else.
@@ -461,7 +461,7 @@ void suite_fuzz() {
     EXPECT(e.field() == "message", "deep nesting error names " << e.field());
   }
   EXPECT(rejected > 0, "the fuzzer rejected nothing");
-  std::cout << "fuzz: " << rounds << " mutations (" << accepted << " still valid, " << rejected
+  if (!g_failures) std::cout << "fuzz: " << rounds << " mutations (" << accepted << " still valid, " << rejected
             << " rejected with ProtocolError) and 2000 random buffers, no other exception" << std::endl;
 }
 
@@ -484,7 +484,7 @@ void suite_curve_files() {
     EXPECT(std::string(e.what()).find("server.key") != std::string::npos, "error names the file: " << e.what());
   }
   fs::remove_all(dir);
-  std::cout << "curve_files: ZeroMQ certificate files read, a missing secret named" << std::endl;
+  if (!g_failures) std::cout << "curve_files: ZeroMQ certificate files read, a missing secret named" << std::endl;
 }
 
 void suite_control_timeout() {
@@ -512,7 +512,7 @@ void suite_control_timeout() {
   const double waited_ms = static_cast<double>(facecap::monotonic_ns() - t1) / 1e6;
   EXPECT(waited_ms >= 45 && waited_ms < 1000, "recv waited " << waited_ms << " ms");
   EXPECT(sub.stale(), "a subscriber that heard nothing is stale");
-  std::cout << "control_timeout: gave up after " << took_ms << " ms and 2 reconnects; recv(50) waited " << waited_ms << " ms"
+  if (!g_failures) std::cout << "control_timeout: gave up after " << took_ms << " ms and 2 reconnects; recv(50) waited " << waited_ms << " ms"
             << std::endl;
 }
 
