@@ -79,6 +79,7 @@ def new_stream_id() -> int:
 
 
 def make_header(stream: int, seq: int) -> Header:
+    """A header stamped now (monotonic and wall clock), without timecode."""
     return Header(stream=stream, seq=seq, t_capture_ns=time.monotonic_ns(), t_wall_ns=time.time_ns())
 
 
@@ -86,6 +87,7 @@ def _socket(kind: int, endpoint: str, bind: bool, curve, context, options: dict,
             subscribe: list[bytes] = ()) -> tuple[zmq.Socket, str]:
     context = context or zmq.Context.instance()
     sock = context.socket(kind)
+    applied = False
     try:
         sock.linger = 0  # closing never waits for unsent messages (a dead peer must not hang shutdown)
         for option, value in options.items():
@@ -94,13 +96,14 @@ def _socket(kind: int, endpoint: str, bind: bool, curve, context, options: dict,
             sock.setsockopt(zmq.SUBSCRIBE, prefix)
         if curve is not None:
             curve.apply(sock)
+            applied = True
         if bind:
             sock.bind(endpoint)
             endpoint = sock.getsockopt_string(zmq.LAST_ENDPOINT)
         else:
             sock.connect(endpoint)
     except Exception:
-        if isinstance(curve, CurveServer):
+        if applied:
             curve.release(sock)
         sock.close(0)
         raise
