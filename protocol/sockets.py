@@ -330,7 +330,8 @@ class Subscriber(_Receiving):
     conflating socket takes everything (a heartbeat then replaces data only while the sender is idle).
     A binding latest-only subscriber takes exactly one data topic and no heartbeats (two sockets
     cannot bind one endpoint), so its staleness follows data alone.
-    latest_only=False: one socket keeping up to `rcvhwm` messages (LOSSLESS_RCVHWM by default), for
+    latest_only=False: one socket keeping up to `rcvhwm` messages (LOSSLESS_RCVHWM by default, 0 =
+    unbounded as in ZeroMQ), for
     a recorder; lossless only while the reader keeps up and the publisher's queue (PUBLISH_HWM) holds.
     """
 
@@ -358,7 +359,8 @@ class Subscriber(_Receiving):
         try:
             for prefixes in groups:
                 conflate = latest_only and prefixes != [topic_prefix(Heartbeat.TOPIC)]
-                options = {zmq.CONFLATE: 1} if conflate else {zmq.RCVHWM: rcvhwm or LOSSLESS_RCVHWM}
+                queue = LOSSLESS_RCVHWM if rcvhwm is None else rcvhwm
+                options = {zmq.CONFLATE: 1} if conflate else {zmq.RCVHWM: queue}
                 options[zmq.MAXMSGSIZE] = MAX_MESSAGE_BYTES
                 sock, self.endpoint = _socket(zmq.SUB, endpoint, bind, curve, context, options, prefixes)
                 self._socks.append(sock)

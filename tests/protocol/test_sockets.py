@@ -327,3 +327,10 @@ def test_full_size_describe_over_control():
             got = client.describe()
         assert got.basis.shape == (k, 3 * v) and got.basis.tobytes() == reply_box[0].basis.tobytes()
         assert np.array_equal(got.triangles, reply_box[0].triangles)
+
+
+@pytest.mark.parametrize(("asked", "queue"), [(None, 4096), (0, 0), (7, 7)])
+def test_receive_queue_follows_zeromq_meaning(asked, queue):
+    """0 means unbounded in ZeroMQ, and the solver's lossless mode relies on it."""
+    with Subscriber("tcp://127.0.0.1:*", ["verts/f32"], latest_only=False, rcvhwm=asked, bind=True) as sub:
+        assert sub._sock.rcvhwm == queue
