@@ -142,7 +142,7 @@ def test_cli_fit_eval_export(small_actor, tmp_path, tiny_run):
     config.write_text(f'epochs = 5\nbatch_size = 8\nruns_dir = "{tmp_path / "runs"}"\ncache_dir = "{tmp_path / "c"}"\n')
     runner = CliRunner()
     result = runner.invoke(main, ["fit", str(small_actor), "--preset", "tiny", "--config", str(config), "--epochs", "2",
-                                  "--max-train-frames", "40"])
+                                  "--max-train-frames", "40", "--workers", "1"])
     assert result.exit_code == 0, result.output
     run = tmp_path / "runs" / "00000-testactor-tiny"
     options = json.loads((run / "options.json").read_text())["options"]

@@ -75,3 +75,15 @@ def test_whitening_is_one_global_mean_and_std():
     assert torch.allclose(seen["x"], torch.full_like(seen["x"], 2.0))
     with pytest.raises(ValueError):
         net.set_whitening(0.0, 0.0)
+
+
+def test_output_layer_stays_float32_under_mixed_precision():
+    # CUDA runs use bfloat16 autocast; the same context on the CPU checks the output layer opts out of it.
+    net = ConvFaceNet(50, (32, 32), width=0.1).eval()
+    net.set_pca_output(np.full(150, 10.0, np.float32), np.eye(160, 150, dtype=np.float32))
+    with torch.no_grad(), torch.autocast(device_type="cpu", dtype=torch.bfloat16):
+        vertices, coeffs = net(torch.zeros(1, 1, 32, 32, dtype=torch.uint8))
+    assert vertices.dtype == torch.float32 and coeffs.dtype == torch.float32
+    with torch.no_grad():
+        expected = net.output(coeffs).reshape(1, 50, 3)
+    torch.testing.assert_close(vertices, expected)

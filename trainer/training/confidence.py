@@ -10,9 +10,10 @@ Must never: depend on torch or on files.
 import numpy as np
 
 THRESHOLD_PERCENTILE = 99.0
-# Shrinkage of the covariance towards its mean diagonal: a few thousand frames in 160 dimensions (and
-# the untrained test model) would otherwise give a near-singular matrix and meaningless distances.
-COV_SHRINKAGE = 1e-3
+# Shrinkage of the covariance towards its mean diagonal, by K / T (the relative error of a sample
+# covariance of T frames in K dimensions) within these bounds: a few hundred frames in 160 dimensions
+# (or the untrained test model) would otherwise give a near-singular matrix and meaningless distances.
+MIN_SHRINKAGE, MAX_SHRINKAGE = 1e-3, 0.5
 DEFINITION = "mahalanobis: sqrt((coeffs - coeff_mean)^T inv(coeff_cov) (coeffs - coeff_mean)); warn above threshold"
 
 
@@ -24,7 +25,8 @@ def coefficient_stats(coeffs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     mean = coeffs.mean(axis=0)
     cov = np.cov(coeffs, rowvar=False)
     scale = max(float(np.trace(cov)) / cov.shape[0], 1e-12)
-    cov = cov + COV_SHRINKAGE * scale * np.eye(cov.shape[0])
+    alpha = min(MAX_SHRINKAGE, max(MIN_SHRINKAGE, coeffs.shape[1] / len(coeffs)))
+    cov = (1 - alpha) * cov + alpha * scale * np.eye(cov.shape[0])
     return mean.astype(np.float32), cov.astype(np.float32)
 
 
