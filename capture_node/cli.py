@@ -123,7 +123,10 @@ def main():
 @click.option("--timecode", "tc_mode", type=click.Choice(["clock", "start"]), default="clock",
               help="SMPTE timecode from the host's clock (time of day), or from --tc-start.")
 @click.option("--tc-start", default=None, metavar="HH:MM:SS:FF", help="Start timecode (';' before FF = drop-frame).")
-@click.option("--tc-rate", default="30", help="Timecode rate: 24, 25, 30, 29.97, 30000/1001, 60 ...")
+@click.option("--tc-rate", default="source", help="Timecode rate: source (the source's frame rate), 24, 25, 30, "
+              "29.97, 30000/1001, 60 ...")
+@click.option("--drop-frame/--non-drop-frame", default=False, help="Drop-frame timecode (29.97 and 59.94 only; "
+              "a --tc-start with ';' implies it).")
 @click.option("--segment-frames", type=click.IntRange(min=1), default=900, help="Frames per take segment file.")
 @click.option("--drain-s", type=click.FloatRange(min=0), default=10.0,
               help="At the end, keep pushing the lossless backlog this long.")
@@ -133,12 +136,13 @@ def main():
 @click.option("--curve-clients", type=click.Path(), default=None, metavar="PATH",
               help="CURVE: public keys (a .key file or a folder of them) allowed to connect.")
 @click.option("--progress/--no-progress", default=True, help="Show a tqdm status line.")
-def run_command(source, crop, model, actor, out_hw, fps, camera_size, rotate, publish, preview, preview_hz, preview_width, lossless, take,
-                raw, realtime, frames, tc_mode, tc_start, tc_rate, segment_frames, drain_s, heartbeat_s, curve_secret,
-                curve_clients, progress):
+def run_command(source, crop, model, actor, out_hw, fps, camera_size, rotate, publish, preview, preview_hz,
+                preview_width, lossless, take, raw, realtime, frames, tc_mode, tc_start, tc_rate, drop_frame,
+                segment_frames, drain_s, heartbeat_s, curve_secret, curve_clients, progress):
     """Capture: source -> preprocess -> take + solver + preview, printing frames captured/published/recorded."""
     try:
-        timecode = TimecodeSettings(mode="start" if tc_start else tc_mode, rate=parse_rate(tc_rate), start=tc_start)
+        timecode = TimecodeSettings(mode="start" if tc_start else tc_mode, start=tc_start, drop_frame=drop_frame,
+                                    rate=None if tc_rate == "source" else parse_rate(tc_rate))
         out_hw = parse_hw(out_hw) if out_hw else None
         camera_size = parse_size(camera_size) if camera_size else None
     except ValueError as error:  # ProtocolError and CropConfigError are ValueErrors too

@@ -137,6 +137,10 @@ class CaptureNode:
             if source.ended or self.stop_event.is_set():
                 raise CaptureError(f"source {built.spec} never delivered a frame", counts)
             source_size = tuple(source.size)
+            try:
+                self.stamper.use_source_rate(source.fps)
+            except ValueError as error:
+                raise CaptureError(f"timecode at the source's {source.fps:g} fps: {error}; give --tc-rate") from None
             self.crop = resolve_crop(cfg.crop, cfg.model, cfg.actor, source.source.crop_hint, cfg.out_hw)
             check_against_source(self.crop, source_size)
             crop = self.crop.crop
@@ -211,7 +215,7 @@ class CaptureNode:
         if cfg.raw and first.image.dtype.itemsize != 1:
             raise CaptureError(f"--raw records 8-bit frames; {source.source.spec} delivers {first.image.dtype}")
         meta = {"source": source.source.spec, "crop_origin": self.crop.origin, "timecode_mode": cfg.timecode.mode,
-                "timecode_rate": f"{cfg.timecode.rate[0]}/{cfg.timecode.rate[1]}"}
+                "timecode_rate": "{}/{}".format(*self.stamper.settings.rate)}
         take = TakeWriter(cfg.take, crop=self.crop.crop.as_tuple(), source_size=source.size, fps=source.fps,
                           image_hw=self.crop.out_hw, raw_shape=raw_shape, stream=stream,
                           frames_per_segment=cfg.segment_frames, meta=meta)

@@ -38,7 +38,7 @@ def parse_rate(text: str | float | int) -> tuple[int, int]:
 @dataclass
 class TimecodeSettings:
     mode: str = "clock"  # "clock" | "start"
-    rate: tuple[int, int] = (30, 1)
+    rate: tuple[int, int] | None = None  # None: the source's frame rate, known once it is open
     start: str | None = None  # "HH:MM:SS:FF" (";" before FF for drop-frame), mode "start" only
     drop_frame: bool = False
 
@@ -49,8 +49,14 @@ class TimecodeSettings:
             raise ValueError("timecode mode 'start' needs a start timecode such as 01:00:00:00")
         if self.start and ";" in self.start:
             self.drop_frame = True
-        # Validates the rate (and drop-frame legality) once, at configuration time, not per frame.
+        if self.rate is not None:
+            self.validate()
+
+    def validate(self) -> None:
+        """Rate, drop-frame and start timecode checked once, at configuration time, not per frame."""
         Timecode.from_frame_count(0, *self.rate, self.drop_frame)
+        if self.start:
+            Timecode.parse(self.start, *self.rate)
 
 
 class FrameStamper:
@@ -62,6 +68,17 @@ class FrameStamper:
         self.stream = stream if stream is not None else random.getrandbits(64)
         self.next_seq = 0
         self._start_count = 0
+        if self.settings.rate is not None:
+            self._resolved()
+
+    def use_source_rate(self, fps: float) -> None:
+        """Take the source's frame rate as the timecode rate, unless one was configured."""
+        if self.settings.rate is None:
+            self.settings.rate = parse_rate(fps)
+            self.settings.validate()
+            self._resolved()
+
+    def _resolved(self) -> None:
         if self.settings.mode == "start":
             self._start_count = Timecode.parse(self.settings.start, *self.settings.rate).to_frame_count()
 
@@ -71,6 +88,8 @@ class FrameStamper:
 
     def timecode(self, t_wall_ns: int, source_index: int) -> Timecode:
         s = self.settings
+        if s.rate is None:
+            raise RuntimeError("timecode rate unknown: call use_source_rate(fps) once the source is open")
         if s.mode == "start":
             return Timecode.from_frame_count(self._start_count + source_index, *s.rate, s.drop_frame)
         local = dt.datetime.fromtimestamp(t_wall_ns / 1e9).astimezone()

@@ -193,3 +193,18 @@ def test_run_into_a_full_disk_exits_with_a_clear_error_and_keeps_the_take(tmp_pa
                                                            (60, 80)))
     finally:
         subprocess.run(["umount", str(mount_point)], check=False)
+
+
+def test_timecode_rate_follows_the_source_unless_given(tmp_path):
+    video = write_video(tmp_path / "a.mkv", frames=27, size=SIZE, fps=25.0)
+    take = tmp_path / "T"
+    result = CliRunner().invoke(main, ["run", "--source", str(video), "--crop", "40,20,240,180", "--out-hw", "15x20",
+                                       "--fast", "--take", str(take), "--tc-start", "00:59:59:00", "--publish", "",
+                                       "--preview", "", "--no-progress"])
+    assert result.exit_code == 0, result.output
+    codes = [f.header.timecode for f in TakeReader(take)]
+    assert codes[0].rate == 25 and [str(c) for c in codes[24:27]] == ["00:59:59:24", "01:00:00:00", "01:00:00:01"]
+    result = CliRunner().invoke(main, ["run", "--source", str(video), "--crop", "40,20,240,180", "--drop-frame",
+                                       "--fast", "--publish", "", "--preview", "", "--no-progress"])
+    assert result.exit_code == 3 and "drop-frame exists only at 30000/1001 and 60000/1001" in result.output
+    assert "give --tc-rate" in result.output
