@@ -118,6 +118,7 @@ class StreamClient:
         self.describe_generation = 0  # +1 per accepted describe: the renderer rebuilds when this moves
         self.encoding: str | None = None
         self.latest_preview: np.ndarray | None = None
+        self.latest_preview_message: protocol.Preview | None = None  # crop, source size, take, timecode
         self.latest_heartbeat: protocol.Heartbeat | None = None
         self.last_error = ""
         self._stream: int | None = None
@@ -378,7 +379,7 @@ class StreamClient:
             return
         while (msg := self._preview.recv(0)) is not None:
             if isinstance(msg, protocol.Preview):
-                self.latest_preview = msg.image
+                self.latest_preview, self.latest_preview_message = msg.image, msg
                 self.counts.previews += 1
 
     def close(self) -> None:

@@ -114,8 +114,17 @@ def draw_color_scale(picture: np.ndarray, max_mm: float, label: str = "error mm"
     return picture
 
 
-def preview_panel(image: np.ndarray | None, height: int, width: int | None = None, note: str = "") -> np.ndarray:
-    """The capture picture (gray or BGR, as protocol.Preview carries it) as an RGB panel of this height."""
+CROP_RGB = (255, 210, 60)
+
+
+def preview_panel(image: np.ndarray | None, height: int, width: int | None = None, note: str = "",
+                  crop: tuple[int, int, int, int] | None = None,
+                  source_size: tuple[int, int] | None = None) -> np.ndarray:
+    """The capture picture (gray or BGR, as protocol.Preview carries it) as an RGB panel of this height.
+
+    The preview is the whole source frame downscaled, so `crop` (x, y, w, h in source pixels, what the
+    network sees) is drawn on it scaled by panel size / `source_size`.
+    """
     if image is None:
         panel = np.full((height, width or height * 4 // 3, 3), PANEL_RGB, np.uint8)
         return put_lines(panel, [(note or "no preview yet", WARN_RGB)])
@@ -123,6 +132,12 @@ def preview_panel(image: np.ndarray | None, height: int, width: int | None = Non
     rgb = cv2.cvtColor(img, cv2.COLOR_GRAY2RGB) if img.ndim == 2 or img.shape[2] == 1 else img[:, :, ::-1]
     panel_w = width or max(1, round(rgb.shape[1] * height / rgb.shape[0]))
     panel = cv2.resize(np.ascontiguousarray(rgb), (panel_w, height), interpolation=cv2.INTER_AREA)
+    if crop is not None and source_size is not None and source_size[0] > 0 and source_size[1] > 0:
+        x, y, w, h = crop
+        if (x, y, w, h) != (0, 0, *source_size):
+            sx, sy = panel_w / source_size[0], height / source_size[1]
+            cv2.rectangle(panel, (round(x * sx), round(y * sy)), (round((x + w) * sx) - 1, round((y + h) * sy) - 1),
+                          CROP_RGB, 1, cv2.LINE_AA)
     if note:
         put_lines(panel, [(note, TEXT_RGB)])
     return panel

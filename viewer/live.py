@@ -124,12 +124,18 @@ class LiveView:
         draw_hud(mesh_rgb, info)
         picture = mesh_rgb
         if self.show_preview:
-            note = "" if self.client.latest_preview is not None else f"no preview from {self.client.preview_endpoint}"
-            panel = preview_panel(self.client.latest_preview, self.height, None if note == "" else self.width * 3 // 4,
-                                  note=note)
-            picture = side_by_side(mesh_rgb, panel)
+            picture = side_by_side(mesh_rgb, self._preview_panel())
         self.last_picture = picture
         return picture
+
+    def _preview_panel(self) -> np.ndarray:
+        message = self.client.latest_preview_message
+        if message is None:
+            return preview_panel(None, self.height, self.height * 4 // 3,
+                                 note=f"no preview from {self.client.preview_endpoint}")
+        label = " ".join(part for part in (message.take or "", str(message.header.timecode or "")) if part)
+        return preview_panel(message.image, self.height, note=label, crop=message.crop,
+                             source_size=message.source_size)
 
     def _waiting_note(self) -> str:
         if self.client.describe is None:

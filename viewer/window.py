@@ -106,7 +106,8 @@ def run_window(client: StreamClient, *, backend: str = "glfw", size: tuple[int, 
                max_frames: int | None = None, timeout_s: float | None = None) -> LiveView:
     """Run until the window closes (or max_frames mesh frames were shown / timeout_s passed, for tests)."""
     mesh_w, mesh_h = size
-    window_w = mesh_w + (mesh_w * 3 // 4 + 2 if client.preview_endpoint else 0)
+    # Room for a 4:3 preview at full height; other shapes are letterboxed by the blitter.
+    window_w = mesh_w + (mesh_h * 4 // 3 + 2 if client.preview_endpoint else 0)
     window = open_window(backend, (window_w, mesh_h))
     live = LiveView(client, mesh_w, mesh_h, ctx=window.ctx, reference=reference, heat_max_mm=heat_max_mm,
                     confidence_warn=confidence_warn, yaw_deg=yaw_deg, pitch_deg=pitch_deg, samples=samples)

@@ -124,7 +124,7 @@ def test_headless_window_twin_shows_mesh_hud_and_preview(mesh):
     port = preview_pub.bind_to_random_port("tcp://127.0.0.1")
     gray = np.tile(np.linspace(0, 255, 80, dtype=np.uint8), (60, 1))
     preview = protocol.Preview(protocol.Header(stream=3, seq=1, t_capture_ns=time.monotonic_ns()), gray,
-                               (0, 0, 300, 400), (300, 400))
+                               (20, 15, 40, 30), (80, 60), take="take-7")  # crop: the middle quarter
     client = StreamClient(solver.pub_endpoint, solver.control_endpoint, f"tcp://127.0.0.1:{port}")
     try:
         with Publishing(solver, rest):
@@ -148,11 +148,20 @@ def test_headless_window_twin_shows_mesh_hud_and_preview(mesh):
         preview_pub.close(linger=0)
     assert live.frames_shown >= 10 and client.counts.previews > 0
     shown = live.window_picture
-    assert shown.shape == (150, 200 + 150 + 2, 3)
+    assert shown.shape == (150, 200 + 2 + 200, 3)
+    # The window shows LiveView's picture (the blit is a plain textured quad).
+    assert np.abs(shown.astype(int) - live.last_picture.astype(int)).mean() < 8
     assert mesh_pixels(shown[:, :200]).mean() > 0.1
     # The preview panel carries the gray ramp: brightness rises left to right.
     ramp = shown[100:140, 210:345].astype(float).mean(axis=(0, 2))
     assert ramp[-10:].mean() > ramp[:10].mean() + 100
+    # The crop rectangle is drawn where the crop lies: panel x 202.., scale 200/80 = 2.5 px per source px.
+    from viewer.hud import CROP_RGB
+
+    crop_px = np.abs(shown.astype(int) - np.asarray(CROP_RGB)).max(axis=2) < 60
+    rows, cols = np.nonzero(crop_px[:, 202:])
+    assert len(rows) > 100
+    assert abs(cols.min() - 50) <= 3 and abs(cols.max() - 149) <= 3 and abs(rows.max() - 112) <= 3
 
 
 def test_strip_and_turntable_from_cache_files(tmp_path, mesh):
