@@ -143,9 +143,12 @@ def online_node_fps(model_path, int8_path, seconds: float, rounds: int = 6) -> d
                               model.card.crop, model.card.source_size))
         seq += 1
 
+    cpu = {"node": [0.0, 0], "bare": [0.0, 0]}  # process CPU seconds, frames
+
     def node_window(window_s):
         send()
         send()
+        cpu_start = time.process_time()
         intervals, started = [], time.perf_counter()
         last = started
         while last - started < window_s:
@@ -154,12 +157,15 @@ def online_node_fps(model_path, int8_path, seconds: float, rounds: int = 6) -> d
                 intervals.append(now - last)
                 last = now
                 send()
+        cpu["node"][0] += time.process_time() - cpu_start
+        cpu["node"][1] += len(intervals)
         while verts.recv(50) is not None:  # let the frames still in flight finish before the bare window
             pass
         return intervals
 
     def bare_window(window_s):
         batch = image[None, None]
+        cpu_start = time.process_time()
         intervals, started = [], time.perf_counter()
         last = started
         while last - started < window_s:
@@ -167,6 +173,8 @@ def online_node_fps(model_path, int8_path, seconds: float, rounds: int = 6) -> d
             now = time.perf_counter()
             intervals.append(now - last)
             last = now
+        cpu["bare"][0] += time.process_time() - cpu_start
+        cpu["bare"][1] += len(intervals)
         return intervals
 
     try:
@@ -183,11 +191,12 @@ def online_node_fps(model_path, int8_path, seconds: float, rounds: int = 6) -> d
         frames_pub.close()
         context.destroy(linger=0)
 
-    def summary(windows):
+    def summary(windows, side):
         return {"fps_best": max(len(x) / sum(x) for x in windows if x),
-                "fps_median_interval": 1.0 / float(np.median(np.concatenate(windows)))}
+                "fps_median_interval": 1.0 / float(np.median(np.concatenate(windows))),
+                "cpu_ms_per_frame": 1000 * cpu[side][0] / max(cpu[side][1], 1)}
 
-    return {"node": summary(node_windows), "bare": summary(bare_windows), "stats": stats}
+    return {"node": summary(node_windows, "node"), "bare": summary(bare_windows, "bare"), "stats": stats}
 
 
 def main(argv: list[str]) -> int:
@@ -219,9 +228,10 @@ def main(argv: list[str]) -> int:
                 f"{r['gflops']:>9.1f}{r['peak']:>9.0%}")
         log(f"({REFERENCE}; int8 'of peak' counts int8 ops against the float32 peak)")
         log("\nonline node (frames in over TCP, f32 vertex frames out, latest-only) vs bare session, batch 1")
-        log("  best window frames/s | frames/s from the median frame interval (robust to preemption)")
-        log(f"{'preset':<7}{'prec':<6}{'node':>8}{'bare':>8}{'ratio':>7}  |{'node':>8}{'bare':>8}{'ratio':>7}"
-            f"{'solve p50':>11}{'e2e p50':>10}{'skipped':>9}")
+        log("  best-window frames/s | frames/s from the median frame interval (robust to preemption) | process CPU ms "
+            "per frame (node includes its sockets, threads and the client)")
+        log(f"{'preset':<7}{'prec':<6}{'node':>8}{'bare':>8}{'ratio':>7}  |{'node':>8}{'bare':>8}{'ratio':>7}  |"
+            f"{'node':>7}{'bare':>7}{'ratio':>7}{'solve p50':>11}{'e2e p50':>10}{'skipped':>9}")
         ratios = []
         for preset, entry in models.items():
             for precision in ("fp32", "int8"):
@@ -229,15 +239,22 @@ def main(argv: list[str]) -> int:
                 node, bare, stats = result["node"], result["bare"], result["stats"]
                 best_ratio = node["fps_best"] / bare["fps_best"]
                 median_ratio = node["fps_median_interval"] / bare["fps_median_interval"]
-                ratios.append((best_ratio, median_ratio))
+                cpu_ratio = bare["cpu_ms_per_frame"] / node["cpu_ms_per_frame"]
+                ratios.append((best_ratio, median_ratio, cpu_ratio))
                 log(f"{preset:<7}{precision:<6}{node['fps_best']:>8.1f}{bare['fps_best']:>8.1f}{best_ratio:>7.0%}  |"
-                    f"{node['fps_median_interval']:>8.1f}{bare['fps_median_interval']:>8.1f}{median_ratio:>7.0%}"
+                    f"{node['fps_median_interval']:>8.1f}{bare['fps_median_interval']:>8.1f}{median_ratio:>7.0%}  |"
+                    f"{node['cpu_ms_per_frame']:>7.1f}{bare['cpu_ms_per_frame']:>7.1f}{cpu_ratio:>7.0%}"
                     f"{stats['solve_ms_p50']:>9.2f}ms{stats['e2e_latency_ms_p50']:>8.2f}ms{stats['frames_skipped']:>9}")
         log(f"load average now {os.getloadavg()[0]:.1f}")
-        worst_best, worst_median = min(r[0] for r in ratios), min(r[1] for r in ratios)
-        verdict = "meets" if max(worst_best, worst_median) >= 0.9 else "MISSES"
-        log(f"\nonline node / bare session, worst case: {worst_best:.0%} best-window, {worst_median:.0%} "
-            f"median-interval ({verdict} the >= 90% target); bench took {time.perf_counter() - t0:.0f} s")
+        worst = [min(r[i] for r in ratios) for i in range(3)]
+        # On a machine shared with other work, wall-clock rates favour the node (it sleeps between frames and
+        # the scheduler rewards that); CPU time per frame is what bounds throughput on a dedicated machine.
+        judged = worst[2] if load > cores * 0.75 else min(worst[0], worst[2])
+        verdict = "meets" if judged >= 0.9 else "MISSES"
+        log(f"\nonline node / bare session, worst case: {worst[0]:.0%} best-window frames/s, {worst[1]:.0%} "
+            f"median-interval, {worst[2]:.0%} CPU per frame -> {judged:.0%} ({verdict} the >= 90% target"
+            f"{'; judged on CPU per frame because the machine is busy' if load > cores * 0.75 else ''}); "
+            f"bench took {time.perf_counter() - t0:.0f} s")
     return 0
 
 

@@ -179,10 +179,12 @@ def online(model_path, int8_path, precision, provider, threads, spin, expect_top
         raise click.ClickException(str(error)) from None
     click.echo(f"solver-node online: publishing {node.endpoints['publish']}, control {node.endpoints['control']}",
                err=True)
-    node.wait(stop)
+    clean = node.wait(stop)
     snapshot = node.stats_dict()
     click.echo(f"solver-node online: stopped after {snapshot['frames_solved']} frames solved, "
                f"{snapshot['frames_skipped']} skipped, {snapshot['drops_bad_message']} bad messages", err=True)
+    if not clean:
+        raise click.ClickException("a solver thread failed (see the log above); the node stopped")
 
 
 @main.command(context_settings=CONTEXT)

@@ -140,12 +140,15 @@ class OnlineSolver:
             thread.join(timeout_s)
         self._close_sockets()
 
-    def wait(self, stop: threading.Event) -> None:
-        """Block until `stop` is set (the CLI's signal handler sets it) or a thread died."""
+    def wait(self, stop: threading.Event) -> bool:
+        """Block until `stop` is set (the CLI's signal handler sets it) or a thread died; False if one died."""
+        clean = True
         while not stop.wait(0.2):
             if not all(t.is_alive() for t in self._threads):
+                clean = False
                 break
         self.stop()
+        return clean
 
     def __enter__(self):
         return self.start()
