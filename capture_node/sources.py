@@ -12,6 +12,8 @@ Must never preprocess, record or publish; decoding of files is capture_node.medi
 
 import abc
 import os
+import queue
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -20,6 +22,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+STREAM_TIMEOUT_MS = 5000  # a network stream silent this long is treated as lost
 LIVE_URL_SCHEMES = ("rtsp://", "rtsps://", "rtmp://", "http://", "https://", "udp://", "tcp://", "srt://")
 
 
@@ -132,8 +135,12 @@ class CameraSource(Source):
         self._count = 0
 
     def open(self, resume_from: int = 0) -> "CameraSource":
-        cap = cv2.VideoCapture(self.target) if isinstance(self.target, int) else \
-            cv2.VideoCapture(self.target, cv2.CAP_FFMPEG)
+        if isinstance(self.target, int):
+            cap = cv2.VideoCapture(self.target)
+        else:
+            # Without timeouts FFmpeg can wait forever on a dead stream; then no reconnect would happen.
+            cap = cv2.VideoCapture(self.target, cv2.CAP_FFMPEG, [cv2.CAP_PROP_OPEN_TIMEOUT_MSEC, STREAM_TIMEOUT_MS,
+                                                                 cv2.CAP_PROP_READ_TIMEOUT_MSEC, STREAM_TIMEOUT_MS])
         if not cap.isOpened():
             cap.release()
             raise SourceError(f"{self.spec}: cannot open (device missing, busy, or stream unreachable)")
@@ -347,7 +354,8 @@ class OakSource(_DaiQueueSource):
             width, height, fps = self.want
             camera = pipeline.create(dai.node.Camera).build(dai.CameraBoardSocket.CAM_A)
             output = camera.requestOutput((width, height), dai.ImgFrame.Type.BGR888i, fps=fps)
-            self._queue = output.createOutputQueue(maxSize=4, blocking=False)
+            # Drained promptly by the GrabberSource thread; the depth only rides out a GIL hiccup.
+            self._queue = output.createOutputQueue(maxSize=30, blocking=False)
             pipeline.start()
         except RuntimeError as error:
             raise SourceError(f"{self.spec}: cannot start the device pipeline: {error}") from error
@@ -464,6 +472,66 @@ class RotatedSource(Source):
 
     def close(self) -> None:
         self.inner.close()
+
+
+class GrabberSource(Source):
+    """Reads a live source on its own thread into an unbounded queue.
+
+    A camera's driver keeps only a few buffers; if the capture loop is busy (a disk burst, a slow
+    publish) when they fill, the driver drops frames. A thread that does nothing but pull frames keeps
+    them all, and turns a camera that goes silent for `stall_s` into a SourceError (a reconnect).
+    """
+
+    def __init__(self, inner: Source, stall_s: float = 3.0):
+        super().__init__(inner.spec)
+        self.inner, self.stall_s = inner, stall_s
+        self.live, self.kind, self.crop_hint = inner.live, inner.kind, inner.crop_hint
+        self._frames: queue.Queue | None = None
+        self._stop = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    def open(self, resume_from: int = 0) -> "GrabberSource":
+        self.inner.open(resume_from)
+        self._size, self._fps = self.inner.size, self.inner.fps
+        self._frames, self._stop = queue.Queue(), threading.Event()
+        self._thread = threading.Thread(target=self._grab, args=(self._frames, self._stop), daemon=True,
+                                        name=f"grab:{self.spec}")
+        self._thread.start()
+        return self
+
+    def _grab(self, frames: queue.Queue, stop: threading.Event) -> None:
+        while not stop.is_set():
+            try:
+                frame = self.inner.read()
+            except SourceError as error:
+                frames.put(error)
+                return
+            frames.put(frame)
+            if frame is None:
+                return
+
+    @property
+    def backlog(self) -> int:
+        return 0 if self._frames is None else self._frames.qsize()
+
+    def read(self) -> SourceFrame | None:
+        if self._frames is None:
+            raise SourceError(f"{self.spec}: not open")
+        try:
+            item = self._frames.get(timeout=self.stall_s)
+        except queue.Empty:
+            raise SourceError(f"{self.spec}: no frame for {self.stall_s:g} s (camera stalled)") from None
+        if isinstance(item, SourceError):
+            raise item
+        return item
+
+    def close(self) -> None:
+        self._stop.set()
+        thread, self._thread = self._thread, None
+        if thread is not None:
+            thread.join(timeout=self.stall_s + 2)
+        self.inner.close()
+        self._frames = None
 
 
 # --- resilience ---------------------------------------------------------------------------------
@@ -596,6 +664,8 @@ def open_source(spec: str, realtime: bool = True, fps: float | None = None, came
     its side) before anything else sees it, so size, crop and recorded raw frames are all upright.
     """
     source = _build_source(str(spec), realtime, fps, camera_size)
+    if source.live:
+        source = GrabberSource(source)
     if rotate_deg:
         source = RotatedSource(source, rotate_deg)
     return source

@@ -190,3 +190,41 @@ def test_rotated_source_turns_frames_and_size(tmp_path):
     assert all(np.array_equal(f.image, np.rot90(frame_image(f.index, SIZE), k=-1)) for f in frames)
     with pytest.raises(SourceConfigError, match="--rotate 45"):
         open_source(str(video), rotate_deg=45)
+
+
+def test_live_sources_are_read_on_a_grabber_thread_that_keeps_every_frame(tmp_path):
+    from capture_node.sources import GrabberSource
+
+    video = write_video(tmp_path / "a.mkv", frames=8, size=SIZE)
+    source = GrabberSource(CameraSource(str(video))).open()
+    try:
+        time.sleep(0.5)  # a busy capture loop: the camera keeps delivering meanwhile
+        assert source.backlog == 9  # all 8 frames already pulled, then the stream ending as a failure
+        assert [source.read().index for _ in range(8)] == list(range(8))
+        with pytest.raises(SourceError, match="stopped delivering"):
+            source.read()
+    finally:
+        source.close()
+    assert isinstance(open_source("rtsp://127.0.0.1:9/none"), GrabberSource)
+
+
+class Silent(CameraSource):
+    """A camera that opens, delivers two frames, then hangs in read (a wedged driver)."""
+
+    def read(self):
+        if self._count >= 2:
+            time.sleep(1.0)
+        return super().read()
+
+
+def test_a_stalled_camera_becomes_a_reconnect(tmp_path):
+    from capture_node.sources import GrabberSource
+
+    video = write_video(tmp_path / "a.mkv", frames=8, size=SIZE)
+    source = GrabberSource(Silent(str(video)), stall_s=0.3).open()
+    try:
+        assert [source.read().index for _ in range(2)] == [0, 1]
+        with pytest.raises(SourceError, match=r"no frame for 0.3 s \(camera stalled\)"):
+            source.read()
+    finally:
+        source.close()
