@@ -180,7 +180,8 @@ class LosslessPusher:
             self._wake.notify_all()
         self._thread.join(drain_s + 1.0)
         left = self.backlog
-        # Frames zmq already queued still leave when a puller is connected: give them a moment.
+        # protocol.sockets closes with linger 0, which would discard frames already handed to zmq but not
+        # yet on the wire; give those a moment to leave (asked of protocol: a linger option on close()).
         self.pusher._sock.close(linger=int(min(drain_s, 2.0) * 1000))
         self.pusher.close()
         return left

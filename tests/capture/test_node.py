@@ -209,7 +209,7 @@ def test_a_slow_disk_is_reported_and_still_loses_nothing(tmp_path, monkeypatch):
     real = take_module._write_all
 
     def slow_disk(fd, data):
-        time.sleep(0.01)
+        time.sleep(0.015)
         real(fd, data)
 
     monkeypatch.setattr(take_module, "_write_all", slow_disk)
