@@ -113,7 +113,7 @@ def bare_session_rows(models: dict, peak: float, seconds: float) -> list[dict]:
     return rows
 
 
-def online_node_fps(model_path, int8_path, seconds: float, rounds: int = 6) -> dict:
+def online_node_fps(model_path, int8_path, seconds: float, rounds: int = 6, tuning=None) -> dict:
     """Node against bare session for one model, latest-only mode over TCP loopback, batch 1.
 
     Bare and node windows alternate; reported per side are the best window's frames/s (least disturbed
@@ -127,7 +127,7 @@ def online_node_fps(model_path, int8_path, seconds: float, rounds: int = 6) -> d
     from solver_node.model import SolverModel
     from solver_node.online import OnlineConfig, OnlineSolver
 
-    model = SolverModel(model_path, int8_path=int8_path, provider="cpu")
+    model = SolverModel(model_path, int8_path=int8_path, provider="cpu", tuning=tuning)
     context = zmq.Context()
     frames_pub = Publisher("tcp://127.0.0.1:*", context=context)
     node = OnlineSolver(model, OnlineConfig(frames=frames_pub.endpoint, publish="tcp://127.0.0.1:*",
@@ -206,7 +206,7 @@ def main(argv: list[str]) -> int:
     args = parser.parse_args(argv)
     presets = ["quick"] if args.quick_only else ["paper", "quick"]
     log = lambda text: print(text, flush=True)  # noqa: E731
-    from solver_node.model import physical_core_count
+    from solver_node.model import SessionTuning, SolverModel, physical_core_count
 
     t0 = time.perf_counter()
     load = os.getloadavg()[0]
@@ -227,6 +227,14 @@ def main(argv: list[str]) -> int:
             log(f"{r['preset']:<7}{r['precision']:<6}{r['batch']:>6}{r['fps']:>10.1f}{r['ms']:>10.2f}"
                 f"{r['gflops']:>9.1f}{r['peak']:>9.0%}")
         log(f"({REFERENCE}; int8 'of peak' counts int8 ops against the float32 peak)")
+        log("\nsession tuning check, batch 1, frames/s (spin-waiting workers vs the default blocking ones)")
+        for preset, entry in models.items():
+            for precision in ("fp32", "int8"):
+                int8 = entry["int8"] if precision == "int8" else None
+                rates = {spin: SolverModel(entry["fp32"], int8_path=int8, provider="cpu",
+                                           tuning=SessionTuning(spin=spin)).frames_per_second(1, args.seconds / 2)
+                         for spin in (True, False)}
+                log(f"  {preset:<6}{precision:<5} spin {rates[True]:7.1f}   no spin (default) {rates[False]:7.1f}")
         log("\nonline node (frames in over TCP, f32 vertex frames out, latest-only) vs bare session, batch 1")
         log("  best-window frames/s | frames/s from the median frame interval (robust to preemption) | process CPU ms "
             "per frame (node includes its sockets, threads and the client)")

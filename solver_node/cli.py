@@ -74,8 +74,9 @@ def _common(function):
                      help="Execution provider; auto = TensorRT, then CUDA, then CPU."),
         click.option("--threads", type=click.IntRange(0, 256), default=0,
                      help="Intra-op threads; 0 = physical cores."),
-        click.option("--spin/--no-spin", default=True,
-                     help="Let onnxruntime workers spin between runs (lower latency, burns idle CPU)."),
+        click.option("--spin/--no-spin", default=False,
+                     help="Let onnxruntime workers spin-wait (helps only on a machine with idle cores; "
+                          "much slower when anything else runs)."),
         click.option("--expect-topology", default=None, metavar="HASH",
                      help="Refuse a model whose topology hash differs (16 hex digits)."),
         click.option("--log-level", type=click.Choice(["debug", "info", "warning", "error"]), default="info"),

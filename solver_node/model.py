@@ -90,7 +90,11 @@ class SessionTuning:
     """CPU session settings. Defaults are what measured fastest on the project's machines."""
 
     intra_op_threads: int = 0  # 0 = physical core count
-    spin: bool = True  # spinning workers cut per-run wake-up latency; turn off on a shared machine
+    # Spinning workers save a wake-up per parallel section, but only where cores sit idle: with anything else
+    # runnable (the node's own socket threads, a capture node, other jobs) a spinning worker burns the CPU
+    # the other thread needed, and a parallel section waits for a descheduled spinner. Measured on the
+    # project's 2-core machine under load: 2-5x lower throughput and 2x the CPU per frame with spinning.
+    spin: bool = False
     arena: bool = True
     optimization: str = "all"  # "all" | "extended" | "basic" | "none"
 

@@ -101,9 +101,9 @@ def test_providers_and_tuning():
     options = SessionTuning().session_options()
     assert options.intra_op_num_threads == physical_core_count() >= 1
     assert options.inter_op_num_threads == 1
-    assert options.get_session_config_entry("session.intra_op.allow_spinning") == "1"
-    assert SessionTuning(spin=False).session_options().get_session_config_entry(
-        "session.intra_op.allow_spinning") == "0"
+    assert options.get_session_config_entry("session.intra_op.allow_spinning") == "0"
+    assert SessionTuning(spin=True).session_options().get_session_config_entry(
+        "session.intra_op.allow_spinning") == "1"
 
 
 def test_choose_batch_size_and_warm_up(tiny_model):
