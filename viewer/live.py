@@ -5,8 +5,8 @@ It must never own a window or an event loop, and never block longer than the tic
 """
 
 import collections
+import dataclasses
 import time
-from dataclasses import dataclass
 
 import moderngl
 import numpy as np
@@ -26,7 +26,7 @@ from viewer.render import MeshRenderer, OrbitView
 FPS_WINDOW_S = 1.0
 
 
-@dataclass
+@dataclasses.dataclass
 class Reference:
     """A tracked point cache to compare the stream against: frame = stream's source_seq + offset."""
 
@@ -40,7 +40,7 @@ class Reference:
         return None
 
 
-@dataclass
+@dataclasses.dataclass
 class ViewToggles:
     wireframe: bool = False
     # With a reference: the heat map by default; the translucent ground truth mixed with it muddies both.
@@ -70,6 +70,7 @@ class LiveView:
         self._shown_ns = collections.deque()
         self.frames_shown = 0
         self.last_picture: np.ndarray | None = None
+        self._mesh_cache: tuple | None = None  # (what was drawn, picture, HUD lines)
         self.window_picture: np.ndarray | None = None  # what a headless window showed last (tests)
 
     # --- camera controls (the window maps mouse and keys onto these) ---------------------------------
@@ -120,7 +121,13 @@ class LiveView:
             mesh_rgb = preview_panel(None, self.height, self.width,
                                      note=self._waiting_note())
         else:
-            mesh_rgb = self._render_mesh(self.last_frame, info)
+            # A window ticks faster than the stream: redraw the mesh only when frame, camera or toggles changed.
+            key = (self.frames_shown, self._generation, self.view, dataclasses.astuple(self.toggles))
+            if self._mesh_cache is None or self._mesh_cache[0] != key:
+                self._mesh_cache = (key, *self._render_mesh(self.last_frame))
+            _, cached, lines = self._mesh_cache
+            mesh_rgb = cached.copy()
+            info.extra = lines + info.extra
         draw_hud(mesh_rgb, info)
         picture = mesh_rgb
         if self.show_preview:
@@ -142,27 +149,29 @@ class LiveView:
             return f"waiting for the solver at {self.client.control_endpoint}"
         return f"waiting for frames on {self.client.connect_endpoint}"
 
-    def _render_mesh(self, frame: SolvedFrame, info: HudInfo) -> np.ndarray:
+    def _render_mesh(self, frame: SolvedFrame) -> tuple[np.ndarray, list[str]]:
+        """The mesh picture (with the colour scale when coloured) and its HUD lines about the reference."""
+        lines = []
         truth = self.reference.frame_for(frame.message.source_seq) if self.reference is not None else None
         if truth is not None and truth.shape != frame.vertices.shape:
-            info.extra.append(f"reference has {truth.shape[0]} vertices, stream {frame.vertices.shape[0]}: ignored")
+            lines.append(f"reference has {truth.shape[0]} vertices, stream {frame.vertices.shape[0]}: ignored")
             truth = None
         colors = None
         if truth is not None:
             error_mm = vertex_error_mm(frame.vertices, truth)
             mask = self.client.describe.mask.astype(bool) if self.client.describe is not None else None
             animated = error_mm[mask] if mask is not None and mask.any() else error_mm
-            info.extra.append(f"rmse vs reference {np.sqrt(np.mean(animated ** 2)):.2f} mm "
-                              f"(frame {frame.message.source_seq + self.reference.offset})")
+            lines.append(f"rmse vs reference {np.sqrt(np.mean(animated ** 2)):.2f} mm "
+                         f"(frame {frame.message.source_seq + self.reference.offset})")
             if self.toggles.heat:
                 colors = heat_colors(error_mm, self.heat_max_mm)
         elif self.reference is not None:
-            info.extra.append("reference: no frame for this source seq")
+            lines.append("reference: no frame for this source seq")
         picture = self.renderer.render(frame.vertices, colors=colors, wireframe=self.toggles.wireframe,
                                        view=self.view, overlay=truth if self.toggles.overlay else None)
         if colors is not None:
             draw_color_scale(picture, self.heat_max_mm)
-        return picture
+        return picture, lines
 
     def _hud_info(self, now_ns: int) -> HudInfo:
         counts = self.client.counts
