@@ -66,7 +66,10 @@ def segment_name(kind: str, index: int) -> str:
     return f"{kind}-{index:06d}.seg"
 
 
-def _pack_record(header: Header, source_index: int, payload: bytes) -> bytes:
+def _pack_record(header: Header, source_index: int, payload) -> tuple[bytes, memoryview]:
+    """(64-byte record header, payload view): written together by one writev, never concatenated,
+    so a raw 1200x1600 BGR frame (5.8 MB) is not copied on its way to disk."""
+    payload = memoryview(payload).cast("B")
     tc = header.timecode
     tc_fields = (tc.hours, tc.minutes, tc.seconds, tc.frames, tc.rate_num, tc.rate_den, int(tc.drop_frame), 1) \
         if tc is not None else (0, 0, 0, 0, 1, 1, 0, 0)
@@ -74,7 +77,7 @@ def _pack_record(header: Header, source_index: int, payload: bytes) -> bytes:
                              source_index, *tc_fields)
     head += b"\0" * _RECORD_PAD
     crc = zlib.crc32(payload, zlib.crc32(head))
-    return head + _CRC.pack(crc) + payload
+    return head + _CRC.pack(crc), payload
 
 
 def _unpack_record(blob: bytes, payload_bytes: int) -> tuple[Header, int, bytes] | None:
@@ -94,13 +97,18 @@ def _unpack_record(blob: bytes, payload_bytes: int) -> tuple[Header, int, bytes]
     return Header(stream=0, seq=seq, t_capture_ns=t_cap, t_wall_ns=t_wall, timecode=timecode), source_index, payload
 
 
-def _write_all(fd: int, data: bytes) -> None:
-    view = memoryview(data)
-    while view:
-        written = os.write(fd, view)
+def _write_all(fd: int, parts) -> None:
+    """Write every byte of `parts` (buffers, in order); a short write continues where it stopped."""
+    views = [memoryview(p).cast("B") for p in parts]
+    while views:
+        written = os.writev(fd, views)
         if written <= 0:  # a regular file reports a full disk as a short write, then ENOSPC
             raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
-        view = view[written:]
+        while views and written >= len(views[0]):
+            written -= len(views[0])
+            views.pop(0)
+        if views and written:
+            views[0] = views[0][written:]
 
 
 def _check_segment_header(path: Path, f, kind: str, payload_bytes: int) -> None:
@@ -318,7 +326,7 @@ class TakeWriter:
         if s.file is None or s.frames_in_segment >= self.frames_per_segment:
             self._close_segment(s)
             self._open_segment(s)
-        record = _pack_record(header, source_index, image.tobytes())
+        record = _pack_record(header, source_index, image)
         start = s.file.tell()
         try:
             _write_all(s.file.fileno(), record)  # unbuffered: a killed process loses nothing already written
@@ -341,7 +349,7 @@ class TakeWriter:
         h, w, c = (*s.shape, 1)[:3]
         head = _SEGMENT_HEADER.pack(SEGMENT_MAGIC, FORMAT_VERSION, KINDS[s.kind], index, h, w, c, s.payload_bytes)
         s.file = open(self.dir / name, "xb", buffering=0)
-        _write_all(s.file.fileno(), head + b"\0" * (SEGMENT_HEADER_BYTES - len(head)))
+        _write_all(s.file.fileno(), [head + b"\0" * (SEGMENT_HEADER_BYTES - len(head))])
         s.frames_in_segment = 0
         s.last_fsync_s = time.monotonic()
         _fsync_dir(self.dir)

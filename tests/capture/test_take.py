@@ -117,13 +117,14 @@ def test_disk_full_mocked_keeps_the_take_so_far(tmp_path, monkeypatch):
     real = take_module._write_all
     budget = {"bytes": 64 + 9 * (64 + HW[0] * HW[1]) + 400}  # 9 records and half of the 10th
 
-    def filling_disk(fd, data):
+    def filling_disk(fd, parts):
+        data = b"".join(bytes(p) for p in parts)
         if len(data) > budget["bytes"]:
-            real(fd, data[:budget["bytes"]])  # a short write, as a filling disk does, then ENOSPC
+            real(fd, [data[:budget["bytes"]]])  # a short write, as a filling disk does, then ENOSPC
             budget["bytes"] = 0
             raise OSError(errno.ENOSPC, "No space left on device")
         budget["bytes"] -= len(data)
-        real(fd, data)
+        real(fd, [data])
 
     monkeypatch.setattr(take_module, "_write_all", filling_disk)
     writer = new_writer(tmp_path / "T", frames_per_segment=100)
@@ -280,3 +281,31 @@ def test_frames_are_fsynced_within_the_interval_even_when_the_source_pauses(tmp_
         time.sleep(0.02)  # no more frames come: the writer must still make the three durable
     assert segment_fd in synced
     writer.close()
+
+
+def test_short_writes_continue_where_they_stopped(tmp_path, monkeypatch):
+    real_writev = os.writev
+    calls = []
+
+    def trickle(fd, buffers):  # a kernel may accept fewer bytes than asked; here at most 1000 per call
+        calls.append(1)
+        budget, chunk = 1000, []
+        for buffer in buffers:
+            take = bytes(buffer[:budget])
+            chunk.append(take)
+            budget -= len(take)
+            if not budget:
+                break
+        return real_writev(fd, chunk)
+
+    monkeypatch.setattr(take_module.os, "writev", trickle)
+    writer = new_writer(tmp_path / "T", raw_shape=(SOURCE[1], SOURCE[0], 3))
+    frames = [make_frame(i) for i in range(3)]
+    for frame in frames:
+        writer.write(frame, raw=frame_image(frame.header.seq, SOURCE))
+    writer.close()
+    monkeypatch.undo()
+    reader = TakeReader(tmp_path / "T")
+    assert len(calls) > 3 * (SOURCE[0] * SOURCE[1] * 3) // 1000
+    assert all(np.array_equal(f.image, o.image) for f, o in zip(reader, frames, strict=True))
+    assert all(np.array_equal(raw, frame_image(h.seq, SOURCE)) for h, raw in reader.iter_raw())
