@@ -11,6 +11,7 @@ This module only parses options and wires the parts together; it must never rend
 """
 
 import logging
+import re
 import sys
 import time
 import tomllib
@@ -97,6 +98,9 @@ config_option = click.option("--config", type=click.Path(dir_okay=False), callba
               help="Tracked point cache (.pc2, .npy, OBJ dir): ground-truth overlay and error heat map.")
 @click.option("--reference-offset", type=int, default=0,
               help="Reference frame = stream frame's source sequence number + this offset.")
+@click.option("--reference-start-tc", default=None, metavar="HH:MM:SS:FF",
+              help="Match reference frames by timecode: the timecode of the cache's first frame "
+                   "(otherwise by the capture's sequence number).")
 @click.option("--encoding", type=click.Choice(["auto", "f32", "f16", "pca"]), default="auto",
               help="Vertex topic to subscribe to; auto picks from the solver's describe (f32 > f16 > pca).")
 @click.option("--size", default="640x480", callback=_parse_size, metavar="WxH", help="Mesh view size in pixels.")
@@ -131,7 +135,7 @@ config_option = click.option("--config", type=click.Path(dir_okay=False), callba
               help="CURVE: the capture node's public key file (secures --preview).")
 @click.option("--log-level", type=click.Choice(["debug", "info", "warning", "error"]), default="info")
 @click.pass_context
-def main(ctx: click.Context, connect, control, preview, reference, reference_offset, encoding, size,
+def main(ctx: click.Context, connect, control, preview, reference, reference_offset, reference_start_tc, encoding, size,
          window_backend, screenshot, frames, timeout_s, stale_ms, describe_timeout_ms, heat_max_mm,
          confidence_warn, wireframe, heat, overlay, yaw, pitch, msaa, client_key, solver_key, preview_key, log_level):
     """Live view of a solver's vertex stream, in a window or headless (--screenshot).
@@ -149,8 +153,12 @@ def main(ctx: click.Context, connect, control, preview, reference, reference_off
     if reference:
         from viewer.strip import read_cache
 
+        if reference_start_tc is not None and not re.fullmatch(r"\d{2}:\d{2}:\d{2}[:;]\d{2}", reference_start_tc):
+            # Checked for shape only: the frame field's range depends on the stream's rate, known later.
+            raise click.BadParameter(f"expected HH:MM:SS:FF (or HH:MM:SS;FF drop-frame), got {reference_start_tc!r}",
+                                     param_hint="--reference-start-tc")
         try:
-            ref = Reference(read_cache(reference), reference_offset)
+            ref = Reference(read_cache(reference), reference_offset, reference_start_tc)
         except ValueError as error:
             raise click.ClickException(str(error)) from None
     curve, preview_curve = _curve_clients(client_key, solver_key, preview_key)

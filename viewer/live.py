@@ -11,6 +11,7 @@ import time
 import moderngl
 import numpy as np
 
+from protocol import Timecode, VertexFrame
 from viewer.client import SolvedFrame, StreamClient
 from viewer.hud import (
     HudInfo,
@@ -28,16 +29,34 @@ FPS_WINDOW_S = 1.0
 
 @dataclasses.dataclass
 class Reference:
-    """A tracked point cache to compare the stream against: frame = stream's source_seq + offset."""
+    """A tracked point cache to compare the stream against.
+
+    Which cache frame belongs to a stream frame: by default the capture's sequence number (source_seq,
+    0 for a take's first frame) + offset. With `start_timecode` (the take's first timecode), the frame's
+    timecode minus it + offset instead, which stays right when the capture skipped source frames.
+    """
 
     vertices: np.ndarray  # (T, V, 3) cm, may be a memmap
     offset: int = 0
+    start_timecode: str | None = None  # "HH:MM:SS:FF"; parsed at each frame's own rate
 
-    def frame_for(self, source_seq: int) -> np.ndarray | None:
-        index = source_seq + self.offset
-        if 0 <= index < len(self.vertices):
-            return np.asarray(self.vertices[index], dtype=np.float32)
-        return None
+    def index_for(self, frame: VertexFrame) -> int | None:
+        if self.start_timecode is None:
+            return frame.source_seq + self.offset
+        tc = frame.header.timecode
+        if tc is None:
+            return None
+        try:
+            start = Timecode.parse(self.start_timecode, tc.rate_num, tc.rate_den)
+        except ValueError:  # e.g. a frame field beyond this rate: no frame matches
+            return None
+        return tc.to_frame_count() - start.to_frame_count() + self.offset
+
+    def frame_for(self, frame: VertexFrame) -> tuple[int | None, np.ndarray | None]:
+        index = self.index_for(frame)
+        if index is not None and 0 <= index < len(self.vertices):
+            return index, np.asarray(self.vertices[index], dtype=np.float32)
+        return index, None
 
 
 @dataclasses.dataclass
@@ -152,7 +171,7 @@ class LiveView:
     def _render_mesh(self, frame: SolvedFrame) -> tuple[np.ndarray, list[str]]:
         """The mesh picture (with the colour scale when coloured) and its HUD lines about the reference."""
         lines = []
-        truth = self.reference.frame_for(frame.message.source_seq) if self.reference is not None else None
+        index, truth = self.reference.frame_for(frame.message) if self.reference is not None else (None, None)
         if truth is not None and truth.shape != frame.vertices.shape:
             lines.append(f"reference has {truth.shape[0]} vertices, stream {frame.vertices.shape[0]}: ignored")
             truth = None
@@ -162,11 +181,11 @@ class LiveView:
             mask = self.client.describe.mask.astype(bool) if self.client.describe is not None else None
             animated = error_mm[mask] if mask is not None and mask.any() else error_mm
             lines.append(f"rmse vs reference {np.sqrt(np.mean(animated ** 2)):.2f} mm "
-                         f"(frame {frame.message.source_seq + self.reference.offset})")
+                         f"(reference frame {index})")
             if self.toggles.heat:
                 colors = heat_colors(error_mm, self.heat_max_mm)
         elif self.reference is not None:
-            lines.append("reference: no frame for this source seq")
+            lines.append(f"reference: no frame {index} (cache has {len(self.reference.vertices)})")
         picture = self.renderer.render(frame.vertices, colors=colors, wireframe=self.toggles.wireframe,
                                        view=self.view, overlay=truth if self.toggles.overlay else None)
         if colors is not None:

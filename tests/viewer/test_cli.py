@@ -263,3 +263,12 @@ def test_strip_takes_its_options_from_the_config_table_and_unknown_keys_are_refu
     config.write_text("[strip]\nframe = 3\n")
     result = CliRunner().invoke(main, ["--config", str(config), "strip", str(tmp_path / "c.pc2"), "--out", "x.png"])
     assert result.exit_code == 2 and "[strip] unknown key 'frame'" in result.output
+
+
+def test_a_malformed_reference_timecode_is_refused_before_connecting(tmp_path, mesh):
+    rest, _ = mesh
+    write_npy(tmp_path / "ref.npy", np.stack([rest] * 3))
+    result = CliRunner().invoke(main, ["--reference", str(tmp_path / "ref.npy"), "--reference-start-tc", "1:00:00",
+                                       "--screenshot", str(tmp_path / "x.png")])
+    assert result.exit_code == 2 and "expected HH:MM:SS:FF" in result.output
+    assert not (tmp_path / "x.png").exists()

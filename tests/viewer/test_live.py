@@ -127,3 +127,27 @@ def test_window_controls_toggle_orbit_zoom_reset_and_quit():
         window.destroy()
         client.close()
         solver.close()
+
+
+def test_reference_frames_follow_the_sequence_number_or_the_timecode():
+    from protocol import Header, Timecode, VertexFrame
+    from viewer.live import Reference
+
+    cache = np.arange(10 * 2 * 3, dtype=np.float32).reshape(10, 2, 3)
+
+    def frame(source_seq, timecode):
+        header = Header(stream=1, seq=99, t_capture_ns=0, timecode=timecode)
+        return VertexFrame(header, "f32", np.zeros((2, 3), np.float32), 0, 0, "m", "t", 5, source_seq)
+
+    by_seq = Reference(cache, offset=1)
+    assert by_seq.frame_for(frame(3, None))[0] == 4
+    np.testing.assert_array_equal(by_seq.frame_for(frame(3, None))[1], cache[4])
+    assert by_seq.frame_for(frame(9, None)) == (10, None)  # past the end: no overlay, never an error
+
+    # The capture skipped source frames: seq says 2, the timecode (from the source's timeline) says 7.
+    by_tc = Reference(cache, start_timecode="01:00:00:00")
+    index, truth = by_tc.frame_for(frame(2, Timecode.parse("01:00:00:07", 25)))
+    assert index == 7
+    np.testing.assert_array_equal(truth, cache[7])
+    assert by_tc.frame_for(frame(2, None)) == (None, None)
+    assert Reference(cache, start_timecode="01:00:00:40").index_for(frame(0, Timecode.parse("01:00:00:01", 25))) is None
