@@ -90,6 +90,7 @@ class LiveView:
         self.frames_shown = 0
         self.last_picture: np.ndarray | None = None
         self._mesh_cache: tuple | None = None  # (what was drawn, picture, HUD lines)
+        self.mesh_error = ""
         self.window_picture: np.ndarray | None = None  # what a headless window showed last (tests)
 
     # --- camera controls (the window maps mouse and keys onto these) ---------------------------------
@@ -114,14 +115,20 @@ class LiveView:
             return
         same_mesh = (self.renderer is not None and self.renderer.vertex_count == describe.rest.shape[0]
                      and np.array_equal(self.renderer.triangles, describe.triangles))
+        self._generation = self.client.describe_generation
         if not same_mesh:
             if self.renderer is not None:
                 self.renderer.release()
-            self.renderer = MeshRenderer(describe.triangles, self.width, self.height, ctx=self.ctx,
-                                         samples=self.samples)
-            self.view = self.renderer.fit(describe.rest, yaw_deg=self.start_yaw_deg, pitch_deg=self.start_pitch_deg)
+                self.renderer = None
             self.last_frame = None  # its vertex count belongs to the old topology
-        self._generation = self.client.describe_generation
+            try:
+                self.renderer = MeshRenderer(describe.triangles, self.width, self.height, ctx=self.ctx,
+                                             samples=self.samples)
+            except ValueError as error:  # e.g. a describe without triangles: show why, keep running
+                self.mesh_error = f"model {describe.model_id} cannot be drawn: {error}"
+                return
+            self.mesh_error = ""
+            self.view = self.renderer.fit(describe.rest, yaw_deg=self.start_yaw_deg, pitch_deg=self.start_pitch_deg)
 
     def tick(self, timeout_ms: int = 10) -> np.ndarray:
         """Poll, render, paint; returns the composite (H, W', 3) uint8 RGB picture."""
@@ -164,6 +171,8 @@ class LiveView:
                              source_size=message.source_size)
 
     def _waiting_note(self) -> str:
+        if self.mesh_error:
+            return self.mesh_error
         if self.client.describe is None:
             return f"waiting for the solver at {self.client.control_endpoint}"
         return f"waiting for frames on {self.client.connect_endpoint}"

@@ -151,3 +151,19 @@ def test_reference_frames_follow_the_sequence_number_or_the_timecode():
     np.testing.assert_array_equal(truth, cache[7])
     assert by_tc.frame_for(frame(2, None)) == (None, None)
     assert Reference(cache, start_timecode="01:00:00:40").index_for(frame(0, Timecode.parse("01:00:00:01", 25))) is None
+
+
+def test_a_describe_without_triangles_is_shown_as_a_problem_not_a_crash():
+    rest, triangles = face_mesh()
+    solver = SolverDouble(describe_reply(rest, triangles[:0]))
+    client = StreamClient(solver.pub_endpoint, solver.control_endpoint)
+    live = LiveView(client, 200, 150)
+    try:
+        tick_until(live, lambda: client.describe is not None, lambda: solver.publish(rest))
+        for _ in range(5):
+            live.tick(10)
+        assert live.renderer is None and "cannot be drawn" in live.mesh_error and live.frames_shown == 0
+    finally:
+        live.release()
+        client.close()
+        solver.close()
