@@ -94,13 +94,13 @@ class Solver:
     """
 
     def __init__(self, model: FaceModel, encoding: str, fps: float = 200.0, curve: CurveServer | None = None,
-                 control_curve: CurveServer | None = None, schedule=None, extra=None):
+                 control_curve: CurveServer | None = None, schedule=None, extra=None, endpoint: str = "tcp://127.0.0.1:*"):
         self.model, self.encoding, self.fps = model, encoding, fps
         self.pool = payload_pool(model, encoding)
         self.schedule = schedule or (lambda i: (0x0123456789ABCDEF, i))
         self.extra = extra
         self.describes = 0
-        self.publisher = Publisher("tcp://127.0.0.1:*", curve=curve)
+        self.publisher = Publisher(endpoint, curve=curve)
         self.control = ControlServer(self._answer, "tcp://127.0.0.1:*", curve=control_curve)
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, daemon=True)
@@ -192,6 +192,15 @@ def test_lossless_stream_decodes_bit_for_bit(subscribe_exe, tmp_path, encoding):
     assert f"{VERTEX_COUNT} vertices, {2 * VERTEX_COUNT - 4} triangles, {COMPONENTS} pca components" in proc.stdout
     first = np.frombuffer(records[0][1], "<f4")[:3]
     assert "first vertex ({:.6f}, {:.6f}, {:.6f}) cm".format(*first) in proc.stdout
+
+
+def test_ipc_transport(subscribe_exe, tmp_path):
+    """The same client over a Unix-domain ipc:// endpoint (what a same-host engine may prefer)."""
+    model = make_model()
+    with Solver(model, "f16", endpoint=f"ipc://{tmp_path}/verts") as solver:
+        proc, dump = run_client(subscribe_exe, solver, tmp_path, "--lossless", frames=10)
+    assert proc.returncode == 0, proc.stderr
+    check_records(read_dump(dump), solver, 10)
 
 
 @pytest.mark.parametrize("encoding", ["f32", "pca"])

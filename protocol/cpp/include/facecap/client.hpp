@@ -160,28 +160,33 @@ class Socket {
       if (zmq_errno() != EINTR) throw ZmqError("zmq_poll");
     }
   }
-  // Receives one whole message (all parts); `parts` says how many it had.
-  std::vector<std::uint8_t> recv(int& parts) {
-    std::vector<std::uint8_t> out;
-    parts = 0;
+  // Receives one whole message (all parts) and hands the first part's bytes to `use` while the
+  // ZeroMQ buffer is alive (no copy); returns the part count, 0 if nothing was waiting.
+  template <class F>
+  int recv(F&& use) {
+    int parts = 0;
     int more = 1;
     while (more) {
       zmq_msg_t msg;
       zmq_msg_init(&msg);
       if (zmq_msg_recv(&msg, sock_, parts == 0 ? ZMQ_DONTWAIT : 0) < 0) {
         zmq_msg_close(&msg);
-        if (parts == 0 && zmq_errno() == EAGAIN) return out;
+        if (parts == 0 && zmq_errno() == EAGAIN) return 0;
         throw ZmqError("zmq_msg_recv");
       }
-      if (parts == 0) {
-        const auto* p = static_cast<const std::uint8_t*>(zmq_msg_data(&msg));
-        out.assign(p, p + zmq_msg_size(&msg));
-      }
-      ++parts;
       more = zmq_msg_more(&msg);
-      zmq_msg_close(&msg);
+      ++parts;
+      if (parts == 1 && !more) {
+        struct Closer {
+          zmq_msg_t* m;
+          ~Closer() { zmq_msg_close(m); }
+        } closer{&msg};
+        use(static_cast<const std::uint8_t*>(zmq_msg_data(&msg)), zmq_msg_size(&msg));
+        return 1;
+      }
+      zmq_msg_close(&msg);  // the parts of a multi-part message are drained and refused
     }
-    return out;
+    return parts;
   }
   void send(const std::vector<std::uint8_t>& data) {
     if (zmq_send(sock_, data.data(), data.size(), 0) < 0) throw ZmqError("zmq_send");
@@ -351,21 +356,20 @@ class Subscriber {
       int wait_ms = -1;
       if (timeout_ms >= 0) wait_ms = static_cast<int>(std::max<std::int64_t>(0, (deadline - monotonic_ns() + 999999) / 1000000));
       if (!sock_.readable(wait_ms)) return std::nullopt;
-      int parts = 0;
-      std::vector<std::uint8_t> data = sock_.recv(parts);
-      if (parts == 0) continue;  // woken without a message (a dropped peer); poll again
-      const std::int64_t t_recv = monotonic_ns();
-      if (parts != 1) {
+      std::optional<Received> delivered;
+      const int parts = sock_.recv([&](const std::uint8_t* data, std::size_t size) {
+        const std::int64_t t_recv = monotonic_ns();
+        try {
+          Message m = decode(data, size);
+          const StreamEvent event = tracker_.observe(m, t_recv);
+          if (deliver_heartbeats_ || !std::holds_alternative<Heartbeat>(m)) delivered = Received{std::move(m), t_recv, size, event};
+        } catch (const ProtocolError& e) {
+          tracker_.error(e);
+        }
+      });
+      if (parts > 1)
         tracker_.error(ProtocolError("message", "expected a single-part message, got " + std::to_string(parts) + " parts"));
-        continue;
-      }
-      try {
-        Message m = decode(data.data(), data.size());
-        const StreamEvent event = tracker_.observe(m, t_recv);
-        if (deliver_heartbeats_ || !std::holds_alternative<Heartbeat>(m)) return Received{std::move(m), t_recv, data.size(), event};
-      } catch (const ProtocolError& e) {
-        tracker_.error(e);
-      }
+      if (delivered) return delivered;
       if (timeout_ms >= 0 && monotonic_ns() >= deadline) return std::nullopt;
     }
   }
@@ -435,13 +439,13 @@ class ControlClient {
       if (attempt) reopen();
       sock_.send(data);
       if (sock_.readable(options_.timeout_ms)) {
-        int parts = 0;
-        std::vector<std::uint8_t> reply = sock_.recv(parts);
+        std::optional<Message> reply;
+        const int parts = sock_.recv([&](const std::uint8_t* bytes, std::size_t size) { reply = decode(bytes, size); });
         if (parts != 1) {
-          reopen();  // a REQ that took a bad reply is still in sync, but start clean anyway
+          reopen();  // start clean rather than trust a peer that sends multi-part replies
           throw ProtocolError("message", "expected a single-part reply, got " + std::to_string(parts) + " parts");
         }
-        return decode(reply.data(), reply.size());
+        return std::move(*reply);
       }
     }
     reopen();  // leave a usable socket for the next call
