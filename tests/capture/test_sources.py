@@ -106,6 +106,11 @@ def test_depthai_replay_missing_file_and_no_device():
         OakReplaySource("/nonexistent/clip.mp4").open()
     import depthai
 
+    # The live device path cannot run without hardware; at least the v3 API it calls must exist.
+    for owner, name in ((depthai.node.Camera, "build"), (depthai.node.Camera, "requestOutput"),
+                        (depthai.CameraBoardSocket, "CAM_A"), (depthai.ImgFrame.Type, "BGR888i"),
+                        (depthai.Device, "getAllAvailableDevices"), (depthai.MessageQueue, "QueueException")):
+        assert hasattr(owner, name), f"depthai {depthai.__version__} lacks {owner.__name__}.{name}"
     if not depthai.Device.getAllAvailableDevices():
         with pytest.raises(SourceError, match="no OAK device"):
             OakSource().open()
