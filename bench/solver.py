@@ -15,6 +15,7 @@ Options: `python -m bench solver --quick-only` (skip the paper network), `--seco
 import argparse
 import os
 import tempfile
+import threading
 import time
 from pathlib import Path
 
@@ -113,6 +114,19 @@ def bare_session_rows(models: dict, peak: float, seconds: float) -> list[dict]:
     return rows
 
 
+def _threads_cpu_s(thread_ids) -> float:
+    """CPU seconds (user + system) used so far by these threads of this process (Linux /proc)."""
+    ticks = os.sysconf("SC_CLK_TCK")
+    total = 0
+    for tid in thread_ids:
+        try:
+            fields = Path(f"/proc/self/task/{tid}/stat").read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        total += int(fields[11]) + int(fields[12])  # utime, stime (fields 14 and 15 of stat)
+    return total / ticks
+
+
 def online_node_fps(model_path, int8_path, seconds: float, rounds: int = 6, tuning=None) -> dict:
     """Node against bare session for one model, latest-only mode over TCP loopback, batch 1.
 
@@ -128,10 +142,15 @@ def online_node_fps(model_path, int8_path, seconds: float, rounds: int = 6, tuni
     from solver_node.online import OnlineConfig, OnlineSolver
 
     model = SolverModel(model_path, int8_path=int8_path, provider="cpu", tuning=tuning)
+    node_context = zmq.Context()
+    node_context.socket(zmq.PUB).close()  # start the node context's I/O thread before listing threads
+    before = set(os.listdir("/proc/self/task"))
+    # The client gets its own context (its own I/O thread), so its CPU can be told apart from the node's.
     context = zmq.Context()
     frames_pub = Publisher("tcp://127.0.0.1:*", context=context)
+    client_threads = (set(os.listdir("/proc/self/task")) - before) | {str(threading.get_native_id())}
     node = OnlineSolver(model, OnlineConfig(frames=frames_pub.endpoint, publish="tcp://127.0.0.1:*",
-                                            control="tcp://127.0.0.1:*"), context).start()
+                                            control="tcp://127.0.0.1:*"), node_context).start()
     verts = Subscriber(node.endpoints["publish"], ["verts/f32"], latest_only=False, context=context)
     h, w = model.input_hw
     image = np.random.default_rng(0).integers(0, 256, (h, w), dtype=np.uint8)
@@ -148,7 +167,7 @@ def online_node_fps(model_path, int8_path, seconds: float, rounds: int = 6, tuni
     def node_window(window_s):
         send()
         send()
-        cpu_start = time.process_time()
+        cpu_start = time.process_time() - _threads_cpu_s(client_threads)
         intervals, started = [], time.perf_counter()
         last = started
         while last - started < window_s:
@@ -157,7 +176,7 @@ def online_node_fps(model_path, int8_path, seconds: float, rounds: int = 6, tuni
                 intervals.append(now - last)
                 last = now
                 send()
-        cpu["node"][0] += time.process_time() - cpu_start
+        cpu["node"][0] += time.process_time() - _threads_cpu_s(client_threads) - cpu_start
         cpu["node"][1] += len(intervals)
         while verts.recv(50) is not None:  # let the frames still in flight finish before the bare window
             pass
@@ -190,6 +209,7 @@ def online_node_fps(model_path, int8_path, seconds: float, rounds: int = 6, tuni
         verts.close()
         frames_pub.close()
         context.destroy(linger=0)
+        node_context.destroy(linger=0)
 
     def summary(windows, side):
         return {"fps_best": max(len(x) / sum(x) for x in windows if x),
@@ -237,7 +257,7 @@ def main(argv: list[str]) -> int:
                 log(f"  {preset:<6}{precision:<5} spin {rates[True]:7.1f}   no spin (default) {rates[False]:7.1f}")
         log("\nonline node (frames in over TCP, f32 vertex frames out, latest-only) vs bare session, batch 1")
         log("  best-window frames/s | frames/s from the median frame interval (robust to preemption) | process CPU ms "
-            "per frame (node includes its sockets, threads and the client)")
+            "per frame (the node's threads and sockets; the client's threads are subtracted)")
         log(f"{'preset':<7}{'prec':<6}{'node':>8}{'bare':>8}{'ratio':>7}  |{'node':>8}{'bare':>8}{'ratio':>7}  |"
             f"{'node':>7}{'bare':>7}{'ratio':>7}{'solve p50':>11}{'e2e p50':>10}{'skipped':>9}")
         ratios = []

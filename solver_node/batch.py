@@ -98,7 +98,12 @@ class _Input:
                                  f" with crop {self.crop}; pass --crop x,y,w,h for this footage")
             x, y, w, h = self.crop
             if x < 0 or y < 0 or x + w > size[0] or y + h > size[1]:
+                self._source.close()
                 raise BatchError(f"{path}: crop {self.crop} does not fit inside the {size[0]}x{size[1]} frames")
+            # Every input is checked before any is solved, but decoders stay closed until their turn: a
+            # night's batch of hundreds of shots must not hold hundreds of open videos.
+            self._source.close()
+            self._source = None
         self.name = path.stem if path.is_file() else path.name
 
     def iter(self, start: int):
@@ -113,12 +118,19 @@ class _Input:
                     image = image[:, :, 0]
                 yield image
         else:
-            for frame in self._source.iter(start):
-                yield preprocess(frame, self.crop, self.hw)
+            from capture_node.media import open_frames
+
+            self._source = open_frames(self.path)
+            try:
+                for frame in self._source.iter(start):
+                    yield preprocess(frame, self.crop, self.hw)
+            finally:
+                self.close()
 
     def close(self):
         if self._source is not None:
             self._source.close()
+            self._source = None
 
 
 def _is_take(path: Path) -> bool:
