@@ -16,6 +16,7 @@ import numpy as np
 from protocol import DescribeReply, VertexFrame
 from protocol.recording import RecordingWriter
 from protocol.sockets import ControlClient, ControlTimeout, Subscriber
+from protocol.vertices import decode_vertices
 from trainer.actordir import Mesh, PC2Writer, write_obj
 from trainer.actordir.atomic import atomic_write
 
@@ -32,14 +33,6 @@ class RecorderResult:
     latency_ms_p50: float
     latency_ms_p99: float
     source_seqs: list[int] = field(default_factory=list, repr=False)
-
-
-def decode_vertices(frame: VertexFrame, describe: DescribeReply) -> np.ndarray:
-    """(V, 3) float32 cm from any encoding; pca uses describe's basis and mean (PROTOCOL.md)."""
-    if frame.encoding == "pca":
-        flat = describe.mean + frame.data.astype(np.float32) @ describe.basis
-        return flat.reshape(-1, 3).astype(np.float32)
-    return frame.data.astype(np.float32)
 
 
 def describe_solver(control: str, timeout_s: float, curve=None) -> DescribeReply:

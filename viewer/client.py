@@ -30,6 +30,7 @@ import zmq
 import protocol
 from protocol.curve import CurveClient
 from protocol.sockets import ControlClient, ControlTimeout, Subscriber
+from protocol.vertices import decode_vertices
 
 log = logging.getLogger(__name__)
 
@@ -76,22 +77,6 @@ def latency_ms(header: protocol.Header, now_mono_ns: int, now_wall_ns: int) -> f
         if -MAX_PLAUSIBLE_LATENCY_NS <= wall <= MAX_PLAUSIBLE_LATENCY_NS:
             return wall / 1e6
     return None
-
-
-def decode_vertices(frame: protocol.VertexFrame, describe: protocol.DescribeReply) -> np.ndarray:
-    """(V, 3) float32 cm from any of the three encodings; raises ValueError if it does not fit the model."""
-    n = describe.rest.shape[0]
-    if frame.encoding == "pca":
-        k = describe.basis.shape[0]
-        if frame.data.shape != (k,):
-            raise ValueError(f"verts/pca data: expected {k} coefficients for model {describe.model_id}, "
-                             f"got shape {list(frame.data.shape)}")
-        flat = describe.mean + frame.data.astype(np.float32) @ describe.basis
-        return flat.reshape(n, 3).astype(np.float32, copy=False)
-    if frame.data.shape != (n, 3):
-        raise ValueError(f"verts/{frame.encoding} data: expected ({n}, 3) for topology {describe.topology_hash}, "
-                         f"got {list(frame.data.shape)}")
-    return np.array(frame.data, dtype=np.float32)  # a copy: the message buffer is read-only
 
 
 class StreamClient:
