@@ -12,7 +12,7 @@ import cv2
 import pytest
 
 INPUT_HW = (60, 80)
-LONG_VIDEO_REPEATS = 3  # the tiny actor's 93 frames, three times: ~9 s at 30 fps
+LONG_VIDEO_REPEATS = 5  # the tiny actor's 93 frames, five times: ~15 s at 30 fps
 
 
 @pytest.fixture(scope="session")

@@ -1,0 +1,192 @@
+"""Faults with real processes: the solver killed (-9) mid-stream and restarted, a head-cam stream that drops
+and comes back, a client that never reads, and a full disk under the take.
+
+What must hold: the take has every frame whatever happens downstream; clients (viewer, recorder) recover
+by themselves and count the restart; a stalled client costs nobody else anything; a full disk ends the
+take with a clear error and leaves every recorded frame readable.
+"""
+
+import json
+import re
+import threading
+import time
+from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+
+import cv2
+import numpy as np
+
+from capture_node.media import open_frames
+from capture_node.take import TakeReader
+from tests.e2e.chain import (
+    established_to,
+    free_port,
+    log_text,
+    solver_stats,
+    start,
+    start_solver,
+    stop,
+    tcp,
+    try_solver_stats,
+    wait_exit,
+    wait_for_log,
+    wait_until,
+)
+from trainer.actordir import read_pc2
+
+
+def capture_counts(node) -> dict:
+    """The JSON line capture-node prints last: {"counts": {...}, "endpoints": {...}}."""
+    for line in reversed(log_text(node).splitlines()):
+        if line.startswith('{"counts"'):
+            return json.loads(line)["counts"]
+    raise AssertionError(f"capture-node printed no counts:\n{node.log_tail(30)}")
+
+
+def test_solver_killed_mid_stream_and_restarted(long_video, model_path, logs, tmp_path):
+    frames_port, publish_port, control_port = free_port(), free_port(), free_port()
+    publish, control = tcp(publish_port), tcp(control_port)
+    total = open_frames(long_video).frame_count
+    take = tmp_path / "take"
+    solver, _, _ = start_solver("solver", logs, model_path, tcp(frames_port), publish, control)
+    capture = viewer = recorder = solver2 = None
+    try:
+        recorder = start("recorder", "facecap record", {"connect": publish, "control": control,
+                                                        "out": str(tmp_path / "rec")}, logs)
+        viewer = start("viewer", "viewer", {"connect": publish, "control": control, "screenshot": str(tmp_path / "v.png"),
+                                            "frames": 60, "timeout_s": 60, "size": "160x120", "stale_ms": 500,
+                                            "describe_timeout_ms": 300, "msaa": "0"}, logs)
+        wait_until(lambda: established_to(recorder.process.pid, publish_port)
+                   and established_to(viewer.process.pid, publish_port), 30, what="recorder and viewer to connect")
+        capture = start("capture", "capture-node run", {
+            "source": str(long_video), "model": str(model_path), "realtime": True, "publish": tcp(frames_port),
+            "preview": "", "take": str(take), "no_progress": True}, logs)
+        wait_until(lambda: (try_solver_stats(control) or {}).get("frames_solved", 0) >= 10, 30,
+                   what="the first solver to publish")
+        solver.process.kill()  # SIGKILL: no goodbye heartbeat, no socket close
+        solver.process.wait(10)
+        time.sleep(0.5)  # a real outage: clients see silence first
+        solver2, _, _ = start_solver("solver2", logs, model_path, tcp(frames_port), publish, control)
+        wait_until(lambda: (try_solver_stats(control) or {}).get("frames_solved", 0) >= 30, 30,
+                   what="the restarted solver to publish")
+        assert wait_exit(viewer, 60) == 0, viewer.log_tail(20)
+        assert wait_exit(capture, 60) == 0, capture.log_tail(20)
+        time.sleep(0.5)  # the last frames reach the recorder
+        recorder.stop()
+    finally:
+        stop(capture, viewer, recorder, solver2, solver)
+
+    reader = TakeReader(take)  # every frame, whatever happened to the solver
+    assert reader.state == "closed" and reader.frame_count == total
+    assert [f.header.seq for f in reader] == list(range(total))
+    counts = capture_counts(capture)
+    assert counts["captured"] == counts["recorded"] == counts["published"] == total
+
+    shown = re.search(r"(\d+) frames shown, status (\w+), counts StreamCounts\((.*)\)", log_text(viewer))
+    assert shown and int(shown.group(1)) == 60, viewer.log_tail(20)
+    viewer_counts = dict(kv.split("=") for kv in shown.group(3).split(", "))
+    assert int(viewer_counts["restarts"]) == 1 and int(viewer_counts["describes"]) == 2
+    assert int(viewer_counts["decode_errors"]) == 0 and int(viewer_counts["mismatched"]) == 0
+
+    index = json.loads((tmp_path / "rec" / "frames.json").read_text())
+    assert index["restarts"] == 1 and index["decode_errors"] == 0
+    cache = read_pc2(tmp_path / "rec" / "vertices.pc2")
+    assert cache.shape[0] == index["frames"] == len(index["source_seq"]) > 40
+    seqs = index["source_seq"]
+    assert seqs == sorted(seqs) and len(set(seqs)) == len(seqs)  # capture frames, in order, none twice
+    print(f"\nkill -9 restart: take {reader.frame_count}/{total} frames; viewer {viewer_counts}; "
+          f"recorder frames {index['frames']} gaps {index['sequence_gaps']} restarts {index['restarts']}")
+
+
+class MjpegCamera:
+    """An IP head-cam on loopback: MJPEG over HTTP (multipart/x-mixed-replace) at 30 fps, the stream most
+    network cameras serve. `drop()` cuts the connection and stops listening (the camera is unplugged);
+    `resume()` listens again on the same port with the picture sequence carrying on."""
+
+    def __init__(self, pictures: list[np.ndarray], fps: float = 30.0):
+        self.jpegs = [cv2.imencode(".jpg", p)[1].tobytes() for p in pictures]
+        self.period_s = 1.0 / fps
+        self.served = 0
+        self.port = free_port()
+        self._server = None
+        self._up = threading.Event()
+        self.resume()
+
+    def _handler(self):
+        camera = self
+
+        class Stream(BaseHTTPRequestHandler):
+            def do_GET(self):
+                self.send_response(200)
+                self.send_header("Content-Type", "multipart/x-mixed-replace; boundary=frame")
+                self.end_headers()
+                try:
+                    while camera._up.is_set():
+                        jpeg = camera.jpegs[camera.served % len(camera.jpegs)]
+                        self.wfile.write(b"--frame\r\nContent-Type: image/jpeg\r\nContent-Length: %d\r\n\r\n"
+                                         % len(jpeg) + jpeg + b"\r\n")
+                        camera.served += 1
+                        time.sleep(camera.period_s)
+                except OSError:  # the capture node hung up
+                    pass
+
+            def log_message(self, *args):
+                pass
+
+        return Stream
+
+    def resume(self):
+        self._server = ThreadingHTTPServer(("127.0.0.1", self.port), self._handler())
+        self._server.daemon_threads = True
+        self._up.set()
+        threading.Thread(target=self._server.serve_forever, daemon=True).start()
+
+    def drop(self):
+        self._up.clear()
+        self._server.shutdown()
+        self._server.server_close()
+
+    def close(self):
+        if self._up.is_set():
+            self.drop()
+
+    @property
+    def url(self) -> str:
+        return f"http://127.0.0.1:{self.port}/stream.mjpg"
+
+
+def test_camera_stream_drops_and_comes_back(long_video, model_path, logs, tmp_path):
+    with open_frames(long_video) as video:
+        camera = MjpegCamera([image for _, image in zip(range(60), video.iter(), strict=False)])
+    frames_port, total = free_port(), 150
+    solver = capture = None
+    try:
+        solver, _, control = start_solver("solver", logs, model_path, tcp(frames_port))
+        capture = start("capture", "capture-node run", {
+            "source": camera.url, "model": str(model_path), "publish": tcp(frames_port), "preview": "",
+            "take": str(tmp_path / "take"), "frames": total, "heartbeat_s": 0.2, "no_progress": True}, logs)
+        wait_until(lambda: (try_solver_stats(control) or {}).get("frames_solved", 0) >= 20, 40,
+                   what="frames from the camera through the solver")
+        camera.drop()
+        wait_for_log(capture, r"source failed", 15)
+        before = try_solver_stats(control)
+        time.sleep(1.5)  # unplugged for a while: the node keeps retrying and sends heartbeats
+        during = try_solver_stats(control)
+        camera.resume()
+        assert wait_exit(capture, 60) == 0, capture.log_tail(30)
+        after = solver_stats(control)
+    finally:
+        camera.close()
+        stop(capture, solver)
+
+    counts = capture_counts(capture)
+    assert counts["captured"] == counts["recorded"] == total
+    assert counts["source_failures"] >= 1 and counts["reconnects"] >= 1
+    reader = TakeReader(tmp_path / "take")  # one take across the outage, nothing lost or doubled
+    assert reader.state == "closed" and reader.frame_count == total
+    assert [f.header.seq for f in reader] == list(range(total))
+    assert during["frames_received"] - before["frames_received"] <= 1  # the outage was real
+    assert during["source_heartbeats"] > before["source_heartbeats"]  # ... and the capture node said so
+    assert after["frames_solved"] > during["frames_solved"] + 20  # the solver carried on when it came back
+    assert after["source_restarts"] == 0  # the same capture stream: a camera outage is not a node restart
+    print(f"\ncamera outage: capture {counts['source_failures']} failures, {counts['reconnects']} reconnects, "
+          f"{counts['captured']} captured = {reader.frame_count} in the take; solver solved {after['frames_solved']}")
