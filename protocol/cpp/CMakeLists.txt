@@ -11,8 +11,25 @@ if(NOT CMAKE_BUILD_TYPE AND NOT CMAKE_CONFIGURATION_TYPES)
 endif()
 
 find_package(Threads REQUIRED)
-find_package(PkgConfig REQUIRED)
-pkg_check_modules(ZMQ REQUIRED IMPORTED_TARGET libzmq)
+# libzmq through pkg-config where there is one, else by plain header/library search (engine build
+# machines, Windows) so pkg-config is not a hard requirement.
+find_package(PkgConfig QUIET)
+if(PkgConfig_FOUND)
+  pkg_check_modules(ZMQ QUIET IMPORTED_TARGET libzmq)
+endif()
+if(TARGET PkgConfig::ZMQ)
+  set(FACECAP_ZMQ_TARGET PkgConfig::ZMQ)
+else()
+  find_path(ZMQ_INCLUDE_DIR zmq.h)
+  find_library(ZMQ_LIBRARY NAMES zmq libzmq)
+  if(NOT ZMQ_INCLUDE_DIR OR NOT ZMQ_LIBRARY)
+    message(FATAL_ERROR "libzmq not found: install it (Debian: apt-get install libzmq3-dev) or set ZMQ_INCLUDE_DIR and ZMQ_LIBRARY")
+  endif()
+  add_library(facecap_zmq INTERFACE)
+  target_include_directories(facecap_zmq INTERFACE ${ZMQ_INCLUDE_DIR})
+  target_link_libraries(facecap_zmq INTERFACE ${ZMQ_LIBRARY})
+  set(FACECAP_ZMQ_TARGET facecap_zmq)
+endif()
 # msgpack-c ships a CMake package that insists on Boost; the client defines MSGPACK_NO_BOOST and
 # needs only the headers, so find those directly.
 find_path(MSGPACK_INCLUDE_DIR msgpack.hpp)
@@ -25,7 +42,7 @@ add_library(facecap::client ALIAS facecap_client)
 target_include_directories(facecap_client INTERFACE ${CMAKE_CURRENT_SOURCE_DIR}/include)
 target_include_directories(facecap_client SYSTEM INTERFACE ${MSGPACK_INCLUDE_DIR})
 target_compile_definitions(facecap_client INTERFACE MSGPACK_NO_BOOST)
-target_link_libraries(facecap_client INTERFACE PkgConfig::ZMQ Threads::Threads)
+target_link_libraries(facecap_client INTERFACE ${FACECAP_ZMQ_TARGET} Threads::Threads)
 
 # Included from another project (add_subdirectory) only the library target is wanted by default.
 if(CMAKE_SOURCE_DIR STREQUAL CMAKE_CURRENT_SOURCE_DIR)
