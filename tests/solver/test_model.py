@@ -71,13 +71,12 @@ def test_not_a_model(tmp_path):
 
 
 def test_int8_model_must_match_the_fp32_card(tiny_model, tmp_path):
-    from tests.solver.conftest import INPUT_HW, grid_mesh
-    from trainer.training.export import make_test_model
-
-    other = tmp_path / "other.onnx"
-    make_test_model(other, grid_mesh(10, 8), input_hw=INPUT_HW, seed=1)
-    with pytest.raises(ModelError, match="int8 model does not match"):
+    other = edited_copy(tiny_model[0], tmp_path / "other_int8.onnx", {PREFIX + "topology_hash": "0123456789abcdef"})
+    with pytest.raises(ModelError, match="other_int8.onnx: int8 model does not match"):
         SolverModel(tiny_model[0], int8_path=other)
+    same = edited_copy(tiny_model[0], tmp_path / "same_int8.onnx", {PREFIX + "quantization": "int8-qdq"})
+    model = SolverModel(tiny_model[0], int8_path=same)
+    assert model.quantization == "int8-qdq" and model.run_path == same and model.path == tiny_model[0]
 
 
 def test_wrong_input_images_are_refused(tiny_model):
