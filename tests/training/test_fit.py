@@ -142,11 +142,13 @@ def test_cli_fit_eval_export(small_actor, tmp_path, tiny_run):
     config.write_text(f'epochs = 5\nbatch_size = 8\nruns_dir = "{tmp_path / "runs"}"\ncache_dir = "{tmp_path / "c"}"\n')
     runner = CliRunner()
     result = runner.invoke(main, ["fit", str(small_actor), "--preset", "tiny", "--config", str(config), "--epochs", "2",
-                                  "--max-train-frames", "40", "--workers", "1"])
+                                  "--max-train-frames", "40", "--workers", "1",
+                                  "--set", "dropout=0.1", "--set", "augment.rotate_deg=2.5"])
     assert result.exit_code == 0, result.output
     run = tmp_path / "runs" / "00000-testactor-tiny"
     options = json.loads((run / "options.json").read_text())["options"]
     assert options["epochs"] == 2 and options["batch_size"] == 8 and options["max_train_frames"] == 40
+    assert options["dropout"] == 0.1 and options["augment"]["rotate_deg"] == 2.5 and options["augment"]["zoom_frac"] == 0.04
     assert runner.invoke(main, ["export", str(run)]).exit_code == 0
     result = runner.invoke(main, ["eval", str(run)])
     assert result.exit_code == 0 and "val RMSE" in result.output

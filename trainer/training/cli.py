@@ -55,6 +55,27 @@ def _input_hw(ctx, param, value):
         raise click.BadParameter(f"expected ROWSxCOLUMNS such as 120x160, got {value!r}") from None
 
 
+def _settings(ctx, param, values):
+    """KEY=VALUE pairs -> {key: value}; dotted keys go into tables (augment.zoom_frac=0.02)."""
+    import tomllib
+
+    out: dict = {}
+    for item in values:
+        key, sep, text = item.partition("=")
+        if not sep or not key.strip():
+            raise click.BadParameter(f"expected KEY=VALUE, got {item!r}")
+        try:
+            value = tomllib.loads(f"v = {text}")["v"]
+        except tomllib.TOMLDecodeError:
+            value = text  # a bare word: a string
+        *tables, leaf = key.strip().split(".")
+        target = out
+        for table in tables:
+            target = target.setdefault(table, {})
+        target[leaf] = value
+    return out
+
+
 @click.command(context_settings=SETTINGS)
 @click.argument("actor_dir", required=False, type=click.Path(exists=True, file_okay=False, path_type=Path))
 @click.option("--preset", default="quick", metavar="NAME", help=f"Preset in trainer/presets/ ({', '.join(preset_names())}).")
@@ -75,10 +96,12 @@ def _input_hw(ctx, param, value):
 @click.option("--max-train-frames", type=click.IntRange(min=0), help="Even subsample of training frames, 0 = all.")
 @click.option("--max-val-frames", type=click.IntRange(min=0), help="Even subsample of validation frames, 0 = all.")
 @click.option("--runs-dir", type=click.Path(file_okay=False), help="Where run folders go [default: runs].")
+@click.option("--set", "settings", multiple=True, metavar="KEY=VALUE", callback=_settings,
+              help="Any other option as a TOML value, e.g. --set dropout=0.1 --set augment.rotate_deg=3.")
 @click.option("--cache-dir", type=click.Path(file_okay=False),
               help="Preprocessed-frame cache [default: $FACECAP_CACHE or ~/.cache/facecap/frames].")
 @_clear_errors
-def fit(actor_dir, preset, config, resume, **flags):
+def fit(actor_dir, preset, config, resume, settings, **flags):
     """Train a face network on ACTOR_DIR; writes runs/NNNNN-<actor>-<preset>/ with model.onnx and a report."""
     from trainer.training.train import fit as run_fit
 
@@ -87,7 +110,7 @@ def fit(actor_dir, preset, config, resume, **flags):
     else:
         if actor_dir is None:
             raise click.UsageError("give ACTOR_DIR (or --resume RUN_DIR)")
-        run_dir = run_fit(actor_dir, load_options(preset, config, flags))
+        run_dir = run_fit(actor_dir, load_options(preset, config, {**settings, **flags}))
     click.echo(f"run folder: {run_dir}")
 
 

@@ -94,6 +94,12 @@ class TrainOptions:
             problems.append(f"dropout must be in [0, 1), got {self.dropout}")
         if self.device not in ("auto", "cpu", "cuda"):
             problems.append(f"device must be auto, cpu or cuda, got {self.device!r}")
+        from trainer.training.augment import AugmentRanges
+
+        try:
+            AugmentRanges.from_dict(self.augment)
+        except (TypeError, ValueError) as error:
+            problems.append(f"augment: {error}")
         if problems:
             raise OptionsError(f"{source}: " + "; ".join(problems))
 
