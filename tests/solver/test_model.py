@@ -141,3 +141,27 @@ def test_gpu_provider_options_are_complete(tiny_model):
     assert trt_options["trt_profile_min_shapes"] == "image:1x1x60x80"
     assert trt_options["trt_profile_max_shapes"] == "image:64x1x60x80"
     assert trt_options["trt_engine_cache_path"].endswith("model.onnx.trt-cache")
+
+
+def test_real_int8_qdq_model_runs_and_tracks_fp32(tiny_model, tmp_path):
+    from tests.solver.helpers import face_like_frames
+    from trainer.training.quantize import quantize_model
+
+    path, card = tiny_model
+    fp32 = SolverModel(path)
+    from capture_node.preprocess import preprocess
+
+    frames = face_like_frames(24, card.source_size)
+    images = np.stack([preprocess(f, card.crop, card.input_hw) for f in frames])
+    int8_path = quantize_model(path, tmp_path / "model_int8.onnx", images[:16])
+    int8 = SolverModel(path, int8_path=int8_path)
+    assert int8.quantization == "int8-qdq"
+    want, _ = fp32.solve(images[16:])
+    got, _ = int8.solve(images[16:])
+    # int8 must follow the frame-to-frame motion fp32 sees: its per-frame deviations from the mean face
+    # correlate strongly with fp32's, and its error stays below that motion.
+    want_motion, got_motion = want - want.mean(axis=0), got - got.mean(axis=0)
+    correlation = np.corrcoef(want_motion.ravel(), got_motion.ravel())[0, 1]
+    error, spread = np.abs(got - want).mean(), np.abs(want_motion).mean()
+    print(f"int8 error {error:.5f} spread {spread:.5f} correlation {correlation:.3f}")
+    assert correlation > 0.8 and error < spread, (correlation, error, spread)
