@@ -14,9 +14,11 @@ from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 
 import cv2
 import numpy as np
+import zmq
 
 from capture_node.media import open_frames
 from capture_node.take import TakeReader
+from protocol.sockets import Subscriber
 from tests.e2e.chain import (
     established_to,
     free_port,
@@ -190,3 +192,68 @@ def test_camera_stream_drops_and_comes_back(long_video, model_path, logs, tmp_pa
     assert after["source_restarts"] == 0  # the same capture stream: a camera outage is not a node restart
     print(f"\ncamera outage: capture {counts['source_failures']} failures, {counts['reconnects']} reconnects, "
           f"{counts['captured']} captured = {reader.frame_count} in the take; solver solved {after['frames_solved']}")
+
+
+class CountingClient:
+    """A subscriber that keeps up: reads every vertex frame on its own thread, noting when each arrived."""
+
+    def __init__(self, endpoint: str):
+        self.subscriber = Subscriber(endpoint, topics=["verts/f32"], latest_only=False)
+        self.arrivals_s: list[float] = []
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self):
+        while not self._stop.is_set():
+            if self.subscriber.recv(timeout_ms=50) is not None:
+                self.arrivals_s.append(time.monotonic())
+
+    def fps(self, start_s: float, end_s: float) -> float:
+        return sum(start_s <= t < end_s for t in self.arrivals_s) / (end_s - start_s)
+
+    def close(self):
+        self._stop.set()
+        self._thread.join(5)
+        self.subscriber.close()
+
+
+def test_a_client_that_never_reads_slows_nobody(long_video, model_path, logs):
+    frames_port, window_s = free_port(), 2.0
+    solver = capture = fast = None
+    context = zmq.Context.instance()
+    stalled = context.socket(zmq.SUB)
+    try:
+        solver, publish, control = start_solver("solver", logs, model_path, tcp(frames_port))
+        fast = CountingClient(publish)
+        capture = start("capture", "capture-node run", {
+            "source": str(long_video), "model": str(model_path), "fps": 60, "realtime": True,
+            "publish": tcp(frames_port), "preview": "", "no_progress": True}, logs)
+        wait_until(lambda: len(fast.arrivals_s) >= 10, 30, what="the fast client's first frames")
+        t0 = time.monotonic()
+        time.sleep(window_s)
+        alone = fast.fps(t0, t0 + window_s), solver_stats(control)
+        # The stalled client: a tiny receive queue and TCP buffer it never drains, subscribed to everything.
+        stalled.setsockopt(zmq.RCVHWM, 1)
+        stalled.setsockopt(zmq.RCVBUF, 4096)
+        stalled.setsockopt(zmq.LINGER, 0)
+        stalled.setsockopt(zmq.SUBSCRIBE, b"")
+        stalled.connect(publish)
+        time.sleep(1.0)  # long enough to fill its queues: 1 s is ~5 MB of vertex frames at 60 fps
+        t1 = time.monotonic()
+        time.sleep(window_s)
+        beside, stats = fast.fps(t1, t1 + window_s), solver_stats(control)
+        backed_up = bool(stalled.getsockopt(zmq.EVENTS) & zmq.POLLIN)  # it really had frames waiting
+        assert capture.running, "the capture ended before both windows were measured; use a longer video"
+    finally:
+        stalled.close(0)
+        if fast is not None:
+            fast.close()
+        stop(capture, solver)
+
+    print(f"\nslow client: fast client {alone[0]:.1f} fps alone, {beside:.1f} fps beside a stalled client "
+          f"(ratio {beside / alone[0]:.2f}); solver fps_out {alone[1]['fps_out']:.1f} -> {stats['fps_out']:.1f}")
+    assert alone[0] > 20, "the reference window itself is too slow to compare"
+    assert beside >= 0.7 * alone[0] and stats["fps_out"] >= 0.7 * alone[1]["fps_out"]
+    assert fast.subscriber.stats.sequence_gaps == 0  # the fast client lost nothing while the other stalled
+    assert backed_up
