@@ -20,7 +20,9 @@ from pathlib import Path
 import numpy as np
 
 from facecap.processes import Node, node_argv, stop_all
-from facecap.recorder import describe_solver, record_stream
+from facecap.recorder import describe_solver
+
+TC_START = "01:00:00:00"  # the replayed shot's first frame; the viewer matches its reference by timecode
 
 
 @dataclass
@@ -136,7 +138,7 @@ def run_chain(opts: DemoOptions, actor_dir: Path, run_dir: Path) -> dict:
         print(f"[demo] solver up: model {describe.model_id}, {describe.rest.shape[0]} vertices", flush=True)
         screenshot = live / "viewer.png"
         viewer_opts = {"connect": ep["verts"], "control": ep["control"], "preview": ep["preview"],
-                       "reference": shot.vertices_path, "frames": min(90, shot.frame_count // 2),
+                       "reference": shot.vertices_path, "reference_start_tc": TC_START, "frames": min(90, shot.frame_count // 2),
                        "timeout_s": shot.frame_count / actor.fps + 30}
         if not (opts.window and os.environ.get("DISPLAY")):
             viewer_opts["screenshot"] = screenshot
@@ -144,16 +146,15 @@ def run_chain(opts: DemoOptions, actor_dir: Path, run_dir: Path) -> dict:
         take = live / "take"
         capture_opts = {"source": f"synth:{actor_dir}:{shot.name}", "model": model, "publish": ep["frames"],
                         "preview": ep["preview"], "take": take, "realtime": True, "no_progress": True,
-                        "timecode": "start", "tc_start": "01:00:00:00", "tc_rate": str(int(actor.fps))}
+                        "timecode": "start", "tc_start": TC_START, "tc_rate": str(int(actor.fps))}
         # The recorder subscribes before capture starts, so the first frames are not lost to the
         # subscription handshake; the capture node then binds and the solver's SUB connects to it.
-        import threading
-
-        recorded = {}
-        recorder = threading.Thread(target=lambda: recorded.update(
-            result=record_stream(ep["verts"], ep["control"], live / "recording", encoding="f32",
-                                 frames=shot.frame_count, idle_stop_s=5.0, fps=actor.fps)), daemon=True)
-        recorder.start()
+        recording = live / "recording"
+        recorder = Node("recorder", node_argv("facecap record", {
+            "connect": ep["verts"], "control": ep["control"], "out": recording, "frames": shot.frame_count,
+            "idle_stop_s": 5.0}), live / "recorder.log").start()
+        nodes.append(recorder)
+        describe_solver(ep["control"], timeout_s=30)  # the recorder describes too: give it its turn
         time.sleep(0.5)
         capture = Node("capture", node_argv("capture-node run", capture_opts), live / "capture.log").start()
         nodes.append(capture)
@@ -161,7 +162,7 @@ def run_chain(opts: DemoOptions, actor_dir: Path, run_dir: Path) -> dict:
         code = capture.wait(shot.frame_count / actor.fps + 120)
         if code != 0:
             raise SystemExit(f"[demo] capture-node exited {code}:\n{capture.log_tail()}")
-        recorder.join(60)
+        recorder.wait(60)
         from protocol.sockets import ControlClient
 
         with ControlClient(ep["control"], timeout_ms=2000) as client:
@@ -169,10 +170,10 @@ def run_chain(opts: DemoOptions, actor_dir: Path, run_dir: Path) -> dict:
         nodes[1].wait(60)
     finally:
         stop_all(nodes[::-1])
-    result = recorded.get("result")
-    if result is None:
-        raise SystemExit(f"[demo] the recorder got nothing; solver log:\n{nodes[0].log_tail()}")
-    return summarize(actor, shot, take, result, solver_stats, screenshot, run_dir, live)
+    index = recording / "frames.json"
+    if recorder.process.returncode != 0 or not index.exists():
+        raise SystemExit(f"[demo] the recorder failed:\n{recorder.log_tail()}\nsolver log:\n{nodes[0].log_tail()}")
+    return summarize(actor, shot, take, json.loads(index.read_text()), solver_stats, screenshot, run_dir, live)
 
 
 def summarize(actor, shot, take, result, solver_stats, screenshot, run_dir, live) -> dict:
@@ -180,8 +181,8 @@ def summarize(actor, shot, take, result, solver_stats, screenshot, run_dir, live
     from trainer.actordir import read_pc2
 
     truth = shot.vertices()
-    got = read_pc2(result.cache_path)
-    seqs = np.asarray(result.source_seqs)
+    got = read_pc2(result["cache_path"])
+    seqs = np.asarray(result["source_seq"], dtype=np.int64)
     inside = seqs < len(truth)
     mask = actor.template.mask
     err_cm = np.linalg.norm(np.asarray(got)[inside][:, mask] - truth[seqs[inside]][:, mask], axis=-1)
@@ -189,14 +190,14 @@ def summarize(actor, shot, take, result, solver_stats, screenshot, run_dir, live
     summary = {
         "shot": shot.name, "shot_frames": shot.frame_count,
         "frames_captured": taken.frame_count, "frames_recorded_in_take": taken.frame_count,
-        "frames_solved": solver_stats.get("frames_solved", solver_stats.get("solved")),
-        "frames_skipped": solver_stats.get("frames_skipped", solver_stats.get("skipped")),
-        "frames_received": result.frames, "sequence_gaps": result.sequence_gaps,
-        "latency_ms_p50": round(result.latency_ms_p50, 2), "latency_ms_p99": round(result.latency_ms_p99, 2),
+        "frames_solved": solver_stats["frames_solved"], "frames_skipped": solver_stats["frames_skipped"],
+        "frames_lost_before_solver": solver_stats.get("frames_lost"),
+        "frames_received": result["frames"], "sequence_gaps": result["sequence_gaps"],
+        "latency_ms_p50": round(result["latency_ms_p50"], 2), "latency_ms_p99": round(result["latency_ms_p99"], 2),
         "stream_rmse_mm": round(float(np.sqrt(np.mean(err_cm**2))) * 10, 3),
         "solver_stats": solver_stats,
         "paths": {"viewer_screenshot": str(screenshot), "plots": str(run_dir / "plots"),
-                  "report": str(run_dir / "report.md"), "cache": result.cache_path, "stream": result.stream_path,
+                  "report": str(run_dir / "report.md"), "cache": result["cache_path"], "stream": result["stream_path"],
                   "take": str(take), "logs": str(live)},
     }
     (live / "summary.json").write_text(json.dumps(summary, indent=2, default=str))

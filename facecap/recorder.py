@@ -7,6 +7,7 @@ solver's files. A crash leaves `*.partial` files, never a cache that looks compl
 
 import json
 import signal
+import threading
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -63,7 +64,9 @@ def record_stream(connect: str, control: str, out_dir: str | Path, *, encoding: 
     def request_stop(*_):
         stop["now"] = True
 
-    previous = {sig: signal.signal(sig, request_stop) for sig in (signal.SIGINT, signal.SIGTERM)}
+    # Signals can only be caught on the main thread; elsewhere the caller stops us through `frames`/idle.
+    on_main = threading.current_thread() is threading.main_thread()
+    previous = {sig: signal.signal(sig, request_stop) for sig in (signal.SIGINT, signal.SIGTERM)} if on_main else {}
     seqs, capture_ns, latency_ms = [], [], []
     cache = PC2Writer(out_dir / "vertices.pc2", vertex_count, start_frame=0.0, sample_rate=1.0)
     stream = RecordingWriter(out_dir / "stream.fcrec")
