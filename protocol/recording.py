@@ -38,6 +38,10 @@ class RecordingError(ValueError):
     """A recording that is not one, or is corrupt before its last record; names the file and offset."""
 
 
+class RecordingWriteError(OSError):
+    """Writing a record failed (a full disk, a vanished drive); every record before it is intact on disk."""
+
+
 @dataclass(frozen=True)
 class Record:
     t_recv_ns: int  # the recorder's monotonic clock when the message arrived
@@ -143,6 +147,7 @@ class RecordingWriter:
         self.path = Path(path)
         self.fsync_interval_s = fsync_interval_s
         self.torn_tail_bytes = 0
+        self._unsynced_ends: list[int] = []  # ends of records written since the last flush, not yet known on disk
         if self.path.exists() and self.path.stat().st_size > 0:
             *_, scan = _records(self.path, scan_only=True)
             self.records = scan.records
@@ -157,25 +162,73 @@ class RecordingWriter:
             self._file.write(FILE_HEADER.pack(MAGIC, FORMAT_VERSION, 0, 0))
             self._sync()
         self._last_sync_s = time.monotonic()
+        self._synced = (self.records, self._file.tell())  # (records, end offset) known to be on disk
+        self.error: RecordingWriteError | None = None
 
     def append(self, data: bytes, t_recv_ns: int) -> None:
-        """Write one record (the message must decode: use protocol.decode first, as record() does)."""
+        """Write one record (the message must decode: use protocol.decode first, as record() does).
+
+        Raises RecordingWriteError when the disk refuses it (ENOSPC...); the file is then cut back to its
+        last whole record, and later appends raise the same error."""
         if len(data) > MAX_MESSAGE_BYTES:
             raise ProtocolError("message", f"{len(data)} bytes is over the {MAX_MESSAGE_BYTES}-byte limit")
-        self._file.write(RECORD_HEADER.pack(len(data), t_recv_ns, _crc(t_recv_ns, data)) + data)
-        self.records += 1
-        if time.monotonic() - self._last_sync_s >= self.fsync_interval_s:
-            self._sync()
+        if self.error is not None:
+            raise self.error
+        record = RECORD_HEADER.pack(len(data), t_recv_ns, _crc(t_recv_ns, data)) + data
+        end = (self._unsynced_ends or [self._synced[1]])[-1] + len(record)
+        try:
+            self._file.write(record)
+            self.records += 1
+            self._unsynced_ends.append(end)
+            if time.monotonic() - self._last_sync_s >= self.fsync_interval_s:
+                self._sync()
+        except OSError as error:
+            self._fail(error)
+
+    def _fail(self, error: OSError) -> None:
+        """Keep every whole record that reached the disk, cut a torn one off, and remember why."""
+        try:
+            self._file.close()  # flushes what it can (maybe part of a record) and closes even when that fails
+        except OSError:
+            pass
+        records, end = self._synced
+        try:
+            size = os.stat(self.path).st_size
+            for record_end in self._unsynced_ends:
+                if record_end <= size:
+                    records, end = records + 1, record_end
+            fd = os.open(self.path, os.O_WRONLY)
+            try:
+                os.ftruncate(fd, end)
+                os.fsync(fd)
+            finally:
+                os.close(fd)
+        except OSError:
+            pass  # readers skip a torn tail anyway
+        self.records = records
+        self.error = RecordingWriteError(error.errno, f"{self.path}: cannot write record {records + 1} "
+                                                      f"({error.strerror}); the {records} records before it "
+                                                      f"are intact")
+        raise self.error from error
 
     def _sync(self) -> None:
         self._file.flush()
         os.fsync(self._file.fileno())
         self._last_sync_s = time.monotonic()
+        if self._unsynced_ends:
+            self._synced = (self.records, self._unsynced_ends[-1])
+            self._unsynced_ends.clear()
 
     def close(self) -> None:
-        if not self._file.closed:
-            self._sync()
-            self._file.close()
+        """Sync and close; after a write error the file is already closed at its last whole record."""
+        if self.error is None and not self._file.closed:
+            try:
+                self._sync()
+            except OSError as error:
+                self._fail(error)
+            finally:
+                if self.error is None:
+                    self._file.close()
 
     def __enter__(self):
         return self

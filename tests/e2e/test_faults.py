@@ -8,17 +8,20 @@ take with a clear error and leaves every recorded frame readable.
 
 import json
 import re
+import subprocess
 import threading
 import time
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 
 import cv2
 import numpy as np
+import pytest
 import zmq
 
 from capture_node.media import open_frames
 from capture_node.take import TakeReader
-from protocol.sockets import Subscriber
+from protocol import Frame
+from protocol.sockets import Publisher, Subscriber, make_header, new_stream_id
 from tests.e2e.chain import (
     established_to,
     free_port,
@@ -33,6 +36,7 @@ from tests.e2e.chain import (
     wait_for_log,
     wait_until,
 )
+from tests.solver.helpers import random_images
 from trainer.actordir import read_pc2
 
 
@@ -257,3 +261,98 @@ def test_a_client_that_never_reads_slows_nobody(long_video, model_path, logs):
     assert beside >= 0.7 * alone[0] and stats["fps_out"] >= 0.7 * alone[1]["fps_out"]
     assert fast.subscriber.stats.sequence_gaps == 0  # the fast client lost nothing while the other stalled
     assert backed_up
+
+
+@pytest.fixture
+def small_disk(tmp_path):
+    """small_disk(size) -> a fresh tmpfs of that size ("300k"): a disk that fills within a second of recording."""
+    mounted_points = []
+
+    def mount(size: str):
+        point = tmp_path / f"disk{len(mounted_points)}"
+        point.mkdir()
+        done = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(point)],
+                              capture_output=True, text=True)
+        if done.returncode != 0:
+            pytest.skip(f"cannot mount a tmpfs here (needs root): {done.stderr.strip()}")
+        mounted_points.append(point)
+        return point
+
+    yield mount
+    for point in mounted_points:
+        subprocess.run(["umount", "-l", str(point)], check=False)
+
+
+def test_full_disk_under_the_take_is_a_clear_error_and_the_take_stays_readable(long_video, model_path, logs,
+                                                                              small_disk):
+    tiny_disk = small_disk("300k")
+    frames_port = free_port()
+    solver = capture = None
+    try:
+        solver, _, control = start_solver("solver", logs, model_path, tcp(frames_port))
+        capture = start("capture", "capture-node run", {
+            "source": str(long_video), "model": str(model_path), "fast": True, "publish": tcp(frames_port),
+            "preview": "", "take": str(tiny_disk / "take"), "segment_frames": 10, "no_progress": True}, logs)
+        code = wait_exit(capture, 60)
+        alive = solver.running and solver_stats(control)["frames_received"] > 0
+    finally:
+        stop(capture, solver)
+    output = log_text(capture)
+    assert code == 3, output[-3000:]
+    assert "disk full after" in output and "intact" in output, output[-3000:]
+    reader = TakeReader(tiny_disk / "take")
+    frames = list(reader)
+    assert reader.state == "failed" and 10 < reader.frame_count < 465 and len(frames) == reader.frame_count
+    assert [f.header.seq for f in frames] == list(range(reader.frame_count))
+    assert alive  # the solver downstream neither noticed nor cared
+    print(f"\nfull disk: capture exit {code}, take {reader.state} with {reader.frame_count} readable frames; "
+          f"{[line for line in output.splitlines() if 'disk full' in line][0]}")
+
+
+@pytest.mark.xfail(strict=True, reason="facecap/cli.py `record` lets the OSError out as a traceback (facecap/ is the "
+                                       "lead's; reported); the stream file itself stays whole (test below)")
+def test_full_disk_under_the_recorder_is_a_clear_error_and_no_complete_looking_cache(model_path, logs, small_disk):
+    tiny_disk = small_disk("1m")  # room for mesh.obj (~0.5 MB) and a few vertex frames (84 kB each)
+
+    solver = recorder = None
+    feed = Publisher("tcp://127.0.0.1:*")
+    try:
+        solver, publish, control = start_solver("solver", logs, model_path, feed.endpoint)
+        recorder = start("recorder", "facecap record", {"connect": publish, "control": control,
+                                                        "out": str(tiny_disk / "rec")}, logs)
+        port = int(publish.rsplit(":", 1)[1])
+        wait_until(lambda: established_to(recorder.process.pid, port) or not recorder.running, 30,
+                   what="the recorder to connect")
+        time.sleep(0.5)
+        stream = new_stream_id()
+        for seq, image in enumerate(random_images(60, (60, 80))):
+            feed.send(Frame(make_header(stream, seq), image, (0, 0, 300, 400), (300, 400)))
+            time.sleep(0.02)
+            if not recorder.running:
+                break
+        code = wait_exit(recorder, 30)
+    finally:
+        stop(recorder, solver)
+        feed.close()
+    output = log_text(recorder)
+    assert code not in (0, None), output[-3000:]
+    assert "No space left" in output or "disk full" in output, output[-3000:]
+    assert "Traceback" not in output, f"a full disk should be a clear message, not a traceback:\n{output[-3000:]}"
+    assert not (tiny_disk / "rec" / "vertices.pc2").exists()  # only a .partial: nothing that looks complete
+
+
+def test_stream_recording_on_a_full_disk_keeps_every_whole_record(small_disk):
+    from protocol.recording import RecordingReader, RecordingWriteError, RecordingWriter
+
+    path = small_disk("200k") / "stream.fcrec"
+    writer = RecordingWriter(path, fsync_interval_s=0.0)
+    message = bytes(range(256)) * 40  # 10 kB: the disk holds about twenty
+    with pytest.raises(RecordingWriteError, match=r"stream\.fcrec: cannot write record \d+ .*records before it are"):
+        for i in range(100):
+            writer.append(message, t_recv_ns=i)
+    writer.close()  # after the failure: nothing more to do, no second error
+    reader = RecordingReader(path)
+    records = list(reader)
+    assert 5 < len(records) == writer.records < 100
+    assert all(r.data == message for r in records) and [r.t_recv_ns for r in records] == list(range(len(records)))
+    assert reader.torn_tail_bytes == 0  # cut back to the last whole record
