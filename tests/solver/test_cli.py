@@ -89,3 +89,16 @@ def test_frame_encoding_roundtrip_helper_is_protocol_encode():
     frame = make_frame(3, random_images(1, INPUT_HW)[0])
     again = decode(encode(frame))
     assert again.header.seq == 3 and again.image.shape == INPUT_HW
+
+
+def test_solver_never_imports_torch(tiny_model, tmp_path):
+    """The node runs on machines without torch: loading, solving and batch writing must not pull it in."""
+    code = ("import sys, numpy as np\n"
+            "from solver_node import batch, cli, online\n"
+            "from solver_node.model import SolverModel\n"
+            f"m = SolverModel({str(tiny_model[0])!r})\n"
+            "m.solve(np.zeros((1, *m.input_hw), np.uint8))\n"
+            "assert 'torch' not in sys.modules, sorted(k for k in sys.modules if k.startswith('torch'))\n")
+    result = subprocess.run([sys.executable, "-c", code], cwd=REPO, env=ENV, capture_output=True, text=True,
+                            timeout=60)
+    assert result.returncode == 0, result.stderr
