@@ -109,6 +109,22 @@ def plan_shots(total_frames: int, rng: np.random.Generator, val_fraction: float 
     return out
 
 
+def actor_plan(minutes: float, seed: int, fps: float = 30.0, val_fraction: float = 0.1) -> list[ShotPlan]:
+    """The shots synthesize_actor writes for these options."""
+    total = max(int(round(minutes * 60.0 * fps)), 1)
+    return plan_shots(total, np.random.default_rng([seed, 0x5407]), val_fraction)
+
+
+def shot_performance(plan: ShotPlan, seed: int, fps: float):
+    """(controls (T, C), head motion (T, 7), light gain (T,)) of one planned shot: its own random
+    stream, so any shot can be regenerated alone."""
+    rng = np.random.default_rng([seed, 0x5407, plan.index])
+    controls = generate_controls(plan.kind, plan.frames, fps, rng)
+    head = generate_head_motion(plan.frames, fps, rng, HEAD_MOTION_AMOUNT[plan.kind])
+    gain = generate_light_gain(plan.frames, fps, rng)
+    return controls, head, gain
+
+
 def _dir_bytes(path: Path) -> int:
     return sum(p.stat().st_size for p in path.rglob("*") if p.is_file())
 
@@ -127,8 +143,7 @@ def synthesize_actor(out_dir, minutes: float, seed: int = 0, source_size=(1200, 
     width, height = int(source_size[0]), int(source_size[1])
     out_dir = Path(out_dir)
     started = time.perf_counter()
-    total = max(int(round(minutes * 60.0 * fps)), 1)
-    plans = plan_shots(total, np.random.default_rng([seed, 0x5407]), val_fraction)
+    plans = actor_plan(minutes, seed, fps, val_fraction)
     face = FaceModel(seed)
     renderer = CameraRenderer(face, width, height)
     crop = Crop(*renderer.crop)
@@ -143,10 +158,7 @@ def synthesize_actor(out_dir, minutes: float, seed: int = 0, source_size=(1200, 
         with ActorWriter(out_dir, name or out_dir.name or "synth", fps, (width, height), crop, face.template,
                          notes=notes, codec=codec, overwrite=overwrite) as writer:
             for plan in plans:
-                rng = np.random.default_rng([seed, 0x5407, plan.index])
-                controls = generate_controls(plan.kind, plan.frames, fps, rng)
-                head = generate_head_motion(plan.frames, fps, rng, HEAD_MOTION_AMOUNT[plan.kind])
-                gain = generate_light_gain(plan.frames, fps, rng)
+                controls, head, gain = shot_performance(plan, seed, fps)
                 bar.set_postfix_str(plan.name)
                 with writer.add_shot(plan.name, plan.kind, plan.split, notes=f"seed {seed}, shot {plan.index}") as shot:
                     for t in range(plan.frames):

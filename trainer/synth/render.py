@@ -207,7 +207,8 @@ class CameraRenderer:
         self.texture = self.ctx.texture((atlas.shape[1], atlas.shape[0]), 4, np.ascontiguousarray(atlas).tobytes())
         self.texture.build_mipmaps()
         self.texture.filter = (moderngl.LINEAR_MIPMAP_LINEAR, moderngl.LINEAR)
-        self.texture.anisotropy = 4.0
+        # No anisotropic filtering: llvmpipe's implementation stalls for minutes on some frames
+        # (measured: one head pose took 115 s with anisotropy 4, 0.09 s without).
         template = face.template
         self.triangles = template.triangles
         count = template.vertex_count
@@ -258,6 +259,17 @@ class CameraRenderer:
         ibo = self.ctx.buffer(np.ascontiguousarray(tri, dtype="i4").tobytes())
         vao = self.ctx.vertex_array(self.prog, [(vbo, "3f 3f", "in_pos", "in_normal")], index_buffer=ibo, index_element_size=4)
         return vao, colour, specular
+
+    def project(self, points, head_pose: HeadPose | None = None) -> np.ndarray:
+        """Pixel coordinates (x right, y down) of head-stabilised points (..., 3) cm."""
+        pose = head_pose or HeadPose()
+        p = np.asarray(points, dtype=np.float64)
+        world = p @ pose.matrix()[:3, :3].T + pose.matrix()[:3, 3]
+        cam = world - self.camera_pos
+        focal = self.focal_px * pose.zoom
+        x = 0.5 * self.width + focal * cam[..., 0] / -cam[..., 2]
+        y = 0.5 * self.height - focal * cam[..., 1] / -cam[..., 2]
+        return np.stack([x, y], axis=-1)
 
     def projection(self, zoom: float = 1.0) -> np.ndarray:
         return _perspective(self.focal_px * zoom, self.width, self.height)
