@@ -11,13 +11,11 @@ import re
 import subprocess
 import threading
 import time
-from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 
-import cv2
-import numpy as np
 import pytest
 import zmq
 
+from bench.soak import MjpegCamera
 from capture_node.media import open_frames
 from capture_node.take import TakeReader
 from protocol import Frame
@@ -101,63 +99,6 @@ def test_solver_killed_mid_stream_and_restarted(long_video, model_path, logs, tm
     assert seqs == sorted(seqs) and len(set(seqs)) == len(seqs)  # capture frames, in order, none twice
     print(f"\nkill -9 restart: take {reader.frame_count}/{total} frames; viewer {viewer_counts}; "
           f"recorder frames {index['frames']} gaps {index['sequence_gaps']} restarts {index['restarts']}")
-
-
-class MjpegCamera:
-    """An IP head-cam on loopback: MJPEG over HTTP (multipart/x-mixed-replace) at 30 fps, the stream most
-    network cameras serve. `drop()` cuts the connection and stops listening (the camera is unplugged);
-    `resume()` listens again on the same port with the picture sequence carrying on."""
-
-    def __init__(self, pictures: list[np.ndarray], fps: float = 30.0):
-        self.jpegs = [cv2.imencode(".jpg", p)[1].tobytes() for p in pictures]
-        self.period_s = 1.0 / fps
-        self.served = 0
-        self.port = free_port()
-        self._server = None
-        self._up = threading.Event()
-        self.resume()
-
-    def _handler(self):
-        camera = self
-
-        class Stream(BaseHTTPRequestHandler):
-            def do_GET(self):
-                self.send_response(200)
-                self.send_header("Content-Type", "multipart/x-mixed-replace; boundary=frame")
-                self.end_headers()
-                try:
-                    while camera._up.is_set():
-                        jpeg = camera.jpegs[camera.served % len(camera.jpegs)]
-                        self.wfile.write(b"--frame\r\nContent-Type: image/jpeg\r\nContent-Length: %d\r\n\r\n"
-                                         % len(jpeg) + jpeg + b"\r\n")
-                        camera.served += 1
-                        time.sleep(camera.period_s)
-                except OSError:  # the capture node hung up
-                    pass
-
-            def log_message(self, *args):
-                pass
-
-        return Stream
-
-    def resume(self):
-        self._server = ThreadingHTTPServer(("127.0.0.1", self.port), self._handler())
-        self._server.daemon_threads = True
-        self._up.set()
-        threading.Thread(target=self._server.serve_forever, daemon=True).start()
-
-    def drop(self):
-        self._up.clear()
-        self._server.shutdown()
-        self._server.server_close()
-
-    def close(self):
-        if self._up.is_set():
-            self.drop()
-
-    @property
-    def url(self) -> str:
-        return f"http://127.0.0.1:{self.port}/stream.mjpg"
 
 
 def test_camera_stream_drops_and_comes_back(long_video, model_path, logs, tmp_path):
