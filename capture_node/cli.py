@@ -14,8 +14,6 @@ import json
 import signal
 import sys
 import threading
-import tomllib
-from pathlib import Path
 
 import click
 
@@ -38,33 +36,9 @@ from capture_node.node import (
 from capture_node.sources import SOURCE_SPEC_HELP, SourceConfigError, SourceError, open_source
 from capture_node.take import TakeError, TakeReader
 from capture_node.timing import TimecodeSettings, parse_rate
+from protocol.config_file import config_option
 
 CONTEXT = {"show_default": True, "help_option_names": ["-h", "--help"], "max_content_width": 110}
-
-
-def _load_config(ctx: click.Context, _param, value):
-    """Eager --config callback: the file's values become the command's defaults, so flags still win."""
-    if value is None:
-        return None
-    path = Path(value)
-    try:
-        data = tomllib.loads(path.read_text())
-    except (OSError, tomllib.TOMLDecodeError) as error:
-        raise click.BadParameter(f"{path}: {error}") from None
-    command = ctx.command.name
-    flat = {k: v for k, v in data.items() if not isinstance(v, dict)}
-    if isinstance(data.get(command), dict):
-        flat.update(data[command])
-    known = {p.name for p in ctx.command.params}
-    defaults = {}
-    for key, val in flat.items():
-        name = key.replace("-", "_")
-        if name not in known:
-            raise click.BadParameter(f"{path}: unknown key {key!r} for `capture-node {command}`; known: "
-                                     f"{sorted(k.replace('_', '-') for k in known if k != 'config')}")
-        defaults[name] = val
-    ctx.default_map = {**(ctx.default_map or {}), **defaults}
-    return path
 
 
 def parse_size(text: str) -> tuple[int, int]:
@@ -80,8 +54,7 @@ def parse_size(text: str) -> tuple[int, int]:
 
 def _source_options(function):
     options = [
-        click.option("--config", type=click.Path(exists=True, dir_okay=False), callback=_load_config, is_eager=True,
-                     expose_value=False, help="TOML file of option values (flags override)."),
+        config_option(),
         click.option("--source", required=True, help=f"Frame source: {SOURCE_SPEC_HELP}."),
         click.option("--crop", default=None, metavar="X,Y,W,H", help="Crop rectangle in source pixels "
                      "(default: from --model, else --actor, else the synthetic shot's actor)."),

@@ -9,59 +9,21 @@ import logging
 import signal
 import sys
 import threading
-import tomllib
 from pathlib import Path
 
 import click
 
+from protocol.config_file import config_option
 from solver_node.model import PROVIDER_ORDER, ModelError, SessionTuning, SolverModel, choose_int8_model
 
 log = logging.getLogger("solver_node")
 CONTEXT = {"show_default": True, "help_option_names": ["-h", "--help"], "max_content_width": 110}
 
 
-def _load_config(ctx: click.Context, _param, value):
-    """Eager --config callback: the file's values become the command's defaults, so flags still win."""
-    if value is None:
-        return None
-    path = Path(value)
-    try:
-        data = tomllib.loads(path.read_text())
-    except (OSError, tomllib.TOMLDecodeError) as error:
-        raise click.BadParameter(f"{path}: {error}") from None
-    command = ctx.command.name
-    flat = {k: v for k, v in data.items() if not isinstance(v, dict)}
-    flat.update(data.get(command, {}) if isinstance(data.get(command), dict) else {})
-    # Keys are the long option names ("max-batch" or "max_batch"), mapped to the parameter they set.
-    by_option = {}
-    for param in ctx.command.params:
-        if param.name == "config":
-            continue
-        by_option[param.name] = param.name
-        for opt in getattr(param, "opts", []):
-            if opt.startswith("--"):
-                by_option[opt[2:].replace("-", "_")] = param.name
-    defaults = {}
-    for key, val in flat.items():
-        name = by_option.get(key.replace("-", "_"))
-        if name is None:
-            raise click.BadParameter(f"{path}: unknown key {key!r} for `solver-node {command}`; known: "
-                                     f"{sorted(o.replace('_', '-') for o in by_option if o in _long_names(ctx))}")
-        defaults[name] = val
-    ctx.default_map = {**(ctx.default_map or {}), **defaults}
-    return path
-
-
-def _long_names(ctx: click.Context) -> set[str]:
-    return {opt[2:].replace("-", "_") for p in ctx.command.params for opt in getattr(p, "opts", [])
-            if opt.startswith("--") and p.name != "config"}
-
-
 def _common(function):
     """Options shared by online and batch: the model, where it runs and how the session is tuned."""
     options = [
-        click.option("--config", type=click.Path(exists=True, dir_okay=False), callback=_load_config,
-                     is_eager=True, expose_value=False, help="TOML file of option values (flags override)."),
+        config_option(),
         click.option("--model", "model_path", required=True, type=click.Path(dir_okay=False),
                      help="model.onnx written by `trainer export`."),
         click.option("--int8", "int8_path", type=click.Path(dir_okay=False), default=None,

@@ -14,55 +14,13 @@ import logging
 import re
 import sys
 import time
-import tomllib
 
 import click
 
+from protocol.config_file import config_option
+
 DEFAULT_CONNECT = "tcp://127.0.0.1:5560"
 DEFAULT_CONTROL = "tcp://127.0.0.1:5561"
-
-
-def _load_config(ctx: click.Context, _param, value):
-    """Option defaults from TOML: top-level keys for `viewer`, a [strip] table for `viewer strip`.
-
-    Keys are the flag names (`heat-max-mm` or `heat_max_mm`); an unknown key is an error, not a silent no-op.
-    """
-    if value is None:
-        return None
-    try:
-        with open(value, "rb") as fh:
-            data = tomllib.load(fh)
-    except OSError as error:
-        raise click.BadParameter(f"{value}: cannot read ({error.strerror})") from None
-    except tomllib.TOMLDecodeError as error:
-        raise click.BadParameter(f"{value}: not valid TOML ({error})") from None
-    if ctx.parent is not None:  # `viewer strip --config`: only the subcommand's table applies
-        ctx.default_map = _defaults_for(ctx.command, data.get(ctx.info_name, {}), value, ctx.info_name)
-        return value
-    group = ctx.command
-    top = {k: v for k, v in data.items() if not (isinstance(v, dict) and k in group.commands)}
-    defaults = _defaults_for(group, top, value, "")
-    for name, command in group.commands.items():
-        if isinstance(data.get(name), dict):
-            defaults[name] = _defaults_for(command, data[name], value, name)
-    ctx.default_map = defaults
-    return value
-
-
-def _defaults_for(command: click.Command, table: dict, path, where: str) -> dict:
-    by_flag = {}
-    for param in command.params:
-        for flag in getattr(param, "opts", []):
-            key = flag.lstrip("-")
-            by_flag[key] = by_flag[key.replace("-", "_")] = param.name
-    defaults = {}
-    for key, item in table.items():
-        if key not in by_flag or key == "config":
-            section = f"[{where}] " if where else ""
-            raise click.BadParameter(f"{path}: {section}unknown key {key!r}; expected one of "
-                                     f"{sorted(k for k in by_flag if '_' not in k and k != 'config')}")
-        defaults[by_flag[key]] = item
-    return defaults
 
 
 def _parse_size(_ctx, _param, value: str) -> tuple[int, int]:
@@ -85,12 +43,8 @@ def _parse_angles(_ctx, _param, value: str) -> tuple[float, ...]:
     return angles
 
 
-config_option = click.option("--config", type=click.Path(dir_okay=False), callback=_load_config, is_eager=True,
-                             expose_value=False, help="TOML file with option values; flags override it.")
-
-
 @click.group(invoke_without_command=True, context_settings={"show_default": True, "max_content_width": 110})
-@config_option
+@config_option()
 @click.option("--connect", default=DEFAULT_CONNECT, metavar="ENDPOINT", help="Solver vertex stream (PUB) to subscribe to.")
 @click.option("--control", default=DEFAULT_CONTROL, metavar="ENDPOINT", help="Solver control socket (REP) for describe.")
 @click.option("--preview", default=None, metavar="ENDPOINT", help="Capture preview stream (PUB), shown beside the mesh.")
@@ -234,7 +188,7 @@ def run_screenshot(client, path, size, frames, timeout_s, reference, heat_max_mm
 
 
 @main.command("strip")
-@config_option
+@config_option()
 @click.argument("cache", type=click.Path(exists=True))
 @click.option("--mesh", "mesh_path", type=click.Path(exists=True, dir_okay=False), required=True,
               help="Template OBJ giving the triangles (and the animated-vertex mask for RMSE).")

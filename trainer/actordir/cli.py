@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import os
 import sys
-import tomllib
 from collections import Counter
 
 # Damaged files are reported as problems with file and frame; FFmpeg's own log lines about the same
@@ -18,36 +17,9 @@ os.environ.setdefault("OPENCV_FFMPEG_LOGLEVEL", "-8")
 import click  # noqa: E402
 
 from capture_node.preprocess import PAPER_OUT_HW  # noqa: E402
+from protocol.config_file import config_option  # noqa: E402
 
 DECODE_CHOICES = ("all", "ends", "none")
-
-
-def _load_config(ctx: click.Context, _param, value):
-    """Eager --config callback: the TOML file's values become defaults, so explicit flags still win."""
-    if not value:
-        return value
-    try:
-        with open(value, "rb") as fh:
-            data = tomllib.load(fh)
-    except (OSError, tomllib.TOMLDecodeError) as exc:
-        raise click.BadParameter(f"{value}: {exc}") from None
-    known = {p.name for p in ctx.command.params}
-    defaults = {}
-    for key, item in data.items():
-        name = key.replace("-", "_")
-        if name not in known or name == "config":
-            raise click.BadParameter(f"{value}: unknown key {key!r}; known: {sorted(k for k in known if k != 'config')}")
-        defaults[name] = item
-    ctx.default_map = {**(ctx.default_map or {}), **defaults}
-    return value
-
-
-def config_option():
-    """The project's `--config FILE.toml` option: file values become defaults, explicit flags override."""
-    return click.option(
-        "--config", type=click.Path(exists=True, dir_okay=False), callback=_load_config, is_eager=True,
-        expose_value=False, help="TOML file of option values (keys as option names); flags override it.",
-    )
 
 
 @click.command(context_settings={"show_default": True, "help_option_names": ["-h", "--help"]})
