@@ -203,7 +203,9 @@ def train_epochs(net, optimizer, train: FrameSet, val: FrameSet, actor, options:
                  log: RunLog, start_epoch: int, history: list) -> None:
     animated_np = animated_indices(actor.template)
     animated = torch.from_numpy(animated_np).to(device)
-    targets = torch.from_numpy(np.ascontiguousarray(train.vertices[:, animated_np]))
+    # Meshes live on the training device once (0.9 GB for the paper's 15k frames x 5k vertices), so a step
+    # moves only its pictures.
+    targets = torch.from_numpy(np.ascontiguousarray(train.vertices[:, animated_np])).to(device)
     val_targets = torch.from_numpy(np.ascontiguousarray(val.vertices[:, animated_np]))
     sampler = EpochSampler(len(train), options.seed, options.aug_rampup_epochs)
     workers = max(0, options.workers)
@@ -211,7 +213,10 @@ def train_epochs(net, optimizer, train: FrameSet, val: FrameSet, actor, options:
         TrainFrames(train.images, AugmentRanges.from_dict(options.augment), options.seed),
         batch_size=options.batch_size, sampler=sampler, num_workers=workers, worker_init_fn=worker_init,
         persistent_workers=workers > 0, pin_memory=device.type == "cuda",
-        prefetch_factor=4 if workers > 0 else None)
+        prefetch_factor=4 if workers > 0 else None,
+        # Workers are spawned, not forked: a fork of a process whose thread pools (torch, onnxruntime,
+        # ZeroMQ) are already running can inherit a held lock and hang forever (seen in the test suite).
+        multiprocessing_context="spawn" if workers > 0 else None)
     steps_per_epoch = len(loader)
     rampdown = rampdown_epochs_for(options.epochs, options.rampdown_fraction)
     for epoch in range(start_epoch, options.epochs):
@@ -227,7 +232,7 @@ def train_epochs(net, optimizer, train: FrameSet, val: FrameSet, actor, options:
             for group in optimizer.param_groups:
                 group["lr"], group["betas"] = lr, (b1, ADAM_BETA2)
             images = _to_memory_format(images.to(device, non_blocking=True), device)
-            target = targets[indices].to(device, non_blocking=True)
+            target = targets[indices.to(device, non_blocking=True)]
             with _autocast(device, options.amp):
                 vertices, _ = net(images)
             loss = masked_mse(vertices.float(), target, animated)
