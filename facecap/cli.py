@@ -13,6 +13,7 @@ from pathlib import Path
 import click
 
 from facecap.processes import Node, node_argv, stop_all
+from protocol.config_file import config_option
 
 ROLES = {  # config section -> node command
     "capture": "capture-node run",
@@ -118,23 +119,24 @@ def keys(directory: Path, roles: tuple[str, ...]):
 @click.option("--frames", type=click.IntRange(min=1), default=None, help="Stop after N frames.")
 @click.option("--idle-stop-s", type=click.FloatRange(min=0.1), default=None,
               help="Stop when no frame came for this long after the first [default: record until Ctrl-C].")
-@click.option("--curve-secret", type=click.Path(exists=True, dir_okay=False), default=None,
-              help="This client's CURVE .key_secret file.")
-@click.option("--curve-server", type=click.Path(exists=True, dir_okay=False), default=None,
-              help="The solver's CURVE public .key file.")
-def record(connect, control, out_dir, encoding, frames, idle_stop_s, curve_secret, curve_server):
+@click.option("--client-key", type=click.Path(exists=True, dir_okay=False), default=None,
+              help="CURVE: this recorder's .key_secret file (as the viewer's option of the same name).")
+@click.option("--solver-key", type=click.Path(exists=True, dir_okay=False), default=None,
+              help="CURVE: the solver's public .key file (secures --connect and --control).")
+@config_option()
+def record(connect, control, out_dir, encoding, frames, idle_stop_s, client_key, solver_key):
     """Record a solver's vertex stream losslessly to a PC2 point cache (+ template OBJ and raw stream)."""
     from tqdm import tqdm
 
     from facecap.recorder import record_stream
 
     curve = None
-    if curve_secret or curve_server:
-        if not (curve_secret and curve_server):
-            raise click.UsageError("CURVE needs both --curve-secret and --curve-server")
+    if client_key or solver_key:
+        if not (client_key and solver_key):
+            raise click.UsageError("CURVE needs both --client-key and --solver-key")
         from protocol.curve import CurveClient
 
-        curve = CurveClient.from_files(curve_secret, curve_server)
+        curve = CurveClient.from_files(client_key, solver_key)
     with tqdm(desc="recorded", unit="frame", total=frames) as bar:
         result = record_stream(connect, control, out_dir, encoding=encoding, frames=frames, idle_stop_s=idle_stop_s,
                                curve=curve, progress=bar)
