@@ -119,3 +119,25 @@ def test_bad_weights_are_refused(face):
         face.evaluate(np.full(len(CONTROL_NAMES), np.nan))
     with pytest.raises(KeyError, match="unknown control"):
         face.weights(smile=1.0)
+
+
+@pytest.mark.parametrize("seed", [1, 2, 3])
+def test_other_identities_open_cleanly(seed):
+    """Every identity's lips part along the whole slit and no triangle tears (a bridge of skin left
+    across an open mouth shows up as one enormously stretched edge)."""
+    face = FaceModel(seed)
+    rest = face.template.vertices
+    tri = face.triangles[face.triangles.max(axis=1) < face.grid_vertex_count]
+    for w in (face.weights(jaw_open=1.0), face.weights(jaw_open=1.0, jaw_side=-1.0), face.weights(funnel=1.0)):
+        v = face.evaluate(w)
+        ratio = max(
+            (np.linalg.norm(v[tri[:, i]] - v[tri[:, (i + 1) % 3]], axis=1)
+             / np.maximum(np.linalg.norm(rest[tri[:, i]] - rest[tri[:, (i + 1) % 3]], axis=1), 0.05)).max()
+            for i in range(3)
+        )
+        assert ratio < 15.0
+    lower = np.arange(face.grid_vertex_count - len(face.duplicated_from), face.grid_vertex_count)
+    mouth = face.grid_source[lower] // len(face.thetas) == face.mouth_row
+    opened = face.evaluate(face.weights(jaw_open=1.0))
+    gap = np.linalg.norm(opened[face.duplicated_from] - opened[lower], axis=1)[mouth]
+    assert np.all(gap[3:-3] > 1.0)

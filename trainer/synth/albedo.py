@@ -114,8 +114,8 @@ def _paint_face(face: FaceModel, rng, size):
 
     # Nostrils on the underside of the nose.
     for s in (1.0, -1.0):
-        nostril = ((x - s * 0.55) / 0.36) ** 2 + ((y - (lay.nose_tip_y_cm - 0.7)) / 0.2) ** 2
-        colour = _mix(colour, (0.15, 0.06, 0.05), 0.9 * smoothstep(1.2, 0.7, nostril) * (z > 0))
+        nostril = ((x - s * 0.55) / 0.3) ** 2 + ((y - (lay.nose_tip_y_cm - 0.78)) / 0.15) ** 2
+        colour = _mix(colour, (0.22, 0.09, 0.07), 0.85 * smoothstep(1.3, 0.6, nostril) * (z > 0))
 
     # Eyes: lash lines on the lid margins, a lid crease, slightly darker lids; brows above.
     brow_hair = _noise(rng, (height, width), 0.0)
@@ -142,7 +142,7 @@ def _paint_face(face: FaceModel, rng, size):
         thickness = 0.38 - 0.22 * np.clip(along, 0, 1)
         brow = smoothstep(thickness + 0.1, thickness - 0.05, np.abs(y - centre_line))
         brow *= smoothstep(-0.05, 0.08, along) * smoothstep(1.02, 0.85, along) * inside * (z > 0)
-        strands = np.clip(0.55 + 0.35 * brow_hair, 0.0, 1.0)
+        strands = np.clip(0.75 + 0.3 * brow_hair, 0.0, 1.0)
         colour = _mix(colour, (0.12, 0.08, 0.06), 0.95 * brow * strands)
 
     # Hair: above the hairline, and over the sides and back of the head.

@@ -86,7 +86,7 @@ class Identity:
     depth_cm: float = 9.5
     crown_cm: float = 12.6
     chin_drop_cm: float = 13.4
-    jaw_taper: float = 0.24
+    jaw_taper: float = 0.2
     eye_y_cm: float = 1.8
     eye_half_spacing_cm: float = 3.15
     eye_half_width_cm: float = 1.25
@@ -171,7 +171,7 @@ def base_surface(theta, phi, ident: Identity):
     y = np.where(lower, ident.chin_drop_cm, ident.crown_cm) * sin_phi
     taper = np.where(lower, 1.0 - ident.jaw_taper * sin_phi**2, 1.0 - 0.05 * sin_phi**2)
     # Boxier than an ellipsoid: a wide cranium, a jaw that stays wide, a chin forward under the lips.
-    width_profile = np.abs(cos_phi) ** np.where(lower, 0.75, 0.55)
+    width_profile = np.abs(cos_phi) ** np.where(lower, 0.55, 0.55)
     x = ident.half_width_cm * taper * np.sin(theta) * width_profile
     depth_profile = np.abs(cos_phi) ** np.where(lower, 0.35, 0.8)
     z = ident.depth_cm * np.cos(theta) * depth_profile
@@ -504,6 +504,9 @@ class FaceModel:
             add(pos, np.array(tri), uv, 4 + jaw)
         self.shell_rest = np.concatenate(parts_pos)
         self.shell_kind = np.concatenate(parts_kind)  # 1,2 eyeballs, 3 cavity, 4 upper teeth, 5 lower teeth
+        # Teeth and cavity must sit behind the lips and cheeks whatever the identity's proportions.
+        inner = self.shell_kind >= 3
+        self.shell_rest[inner] = self._behind_face(self.shell_rest[inner], margin_cm=0.4)
         self.rest_vertices = np.concatenate([self.grid_rest, self.shell_rest]).astype(np.float32)
         self.triangles = np.concatenate([self.grid_triangles] + parts_tri).astype(np.int32)
         self.uv = np.concatenate([self.grid_uv] + parts_uv).astype(np.float32)
@@ -520,6 +523,17 @@ class FaceModel:
             hairline_y_cm=ident.eye_y_cm + ident.brow_gap_cm + 5.8,
             face_front_z_cm=float(self.grid_rest[:, 2].max()),
         )
+
+    def _behind_face(self, points, margin_cm):
+        """Points moved back (-Z) where needed so they lie margin_cm behind the rest face surface."""
+        grid = self.grid_rest
+        near = (grid[:, 2] > 0) & (np.abs(grid[:, 1] - self.identity.mouth_y_cm) < 4.0) & (np.abs(grid[:, 0]) < 5.0)
+        grid = grid[near]
+        d = (points[:, None, 0] - grid[None, :, 0]) ** 2 + (points[:, None, 1] - grid[None, :, 1]) ** 2
+        surface_z = grid[np.argmin(d, axis=1), 2]
+        out = points.copy()
+        out[:, 2] = np.minimum(points[:, 2], surface_z - margin_cm)
+        return out
 
     def _surface_z(self, x, y):
         """z of the rest grid near (x, y) on the face front (nearest grid vertex)."""
@@ -544,8 +558,16 @@ class FaceModel:
         row[:grid_n] = self.grid_source // GRID_COLUMNS
         lower_copy = np.zeros(total, dtype=bool)
         lower_copy[:grid_n] = self.is_lower_copy
-        # lip_side: +1 on the upper lip, -1 on the lower lip, smooth away from the slit.
+        # lip_side: +1 on the upper lip, -1 on the lower lip, smooth away from the slit. Which side a
+        # vertex is on comes from the topology (its row against the slit row), never from its
+        # height alone: lip bulges can lift a row below the slit above the identity's mouth line.
         lip_side = np.tanh((y - mouth_y) / 0.3)
+        grid_row = self.grid_source // GRID_COLUMNS
+        grid_col = self.grid_source % GRID_COLUMNS
+        slit_y = self.grid_rest[self.mouth_row * GRID_COLUMNS + grid_col, 1]
+        magnitude = np.abs(np.tanh((self.grid_rest[:, 1] - slit_y) / 0.3))
+        sign = np.sign(grid_row - self.mouth_row)
+        lip_side[:grid_n] = np.where(sign != 0, sign * magnitude, lip_side[:grid_n])
         on_slit = row == self.mouth_row
         slit_cols = set(self.slit_columns[0][1].tolist())
         col = np.full(total, -1)
