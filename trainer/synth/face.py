@@ -307,7 +307,6 @@ class FaceModel:
         height = feature_height(base[..., 0], base[..., 1], base[..., 2], ident)
         pos = base + normal * height[..., None]
         rows, cols = GRID_ROWS, GRID_COLUMNS
-        self.base_xy = base[..., :2].reshape(-1, 2)
         self.base_normal = normal.reshape(-1, 3)
         pos = pos.reshape(-1, 3)
         self.eye_centres = np.zeros((2, 3))
