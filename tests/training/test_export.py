@@ -32,8 +32,10 @@ def test_make_test_model_is_a_real_onnx_file(tmp_path, face):
     assert read.topology_hash == topology_hash(len(face.vertices), face.triangles)
     assert read.vertex_count == len(face.vertices) and read.input_hw == (60, 80)
     np.testing.assert_array_equal(read.basis, card.basis)
-    # a real PCA: orthonormal rows
-    np.testing.assert_allclose(read.basis @ read.basis.T, np.eye(160), atol=1e-4)
+    # a real PCA: orthogonal rows, scaled by the components' spread (decreasing)
+    gram = read.basis.astype(np.float64) @ read.basis.T
+    np.testing.assert_allclose(gram - np.diag(np.diag(gram)), 0, atol=1e-4 * gram.max())
+    assert np.all(np.diff(np.diag(gram)) <= 1e-9) and np.diag(gram)[0] > 0
     assert read.coeff_cov.shape == (160, 160) and np.isfinite(read.confidence_threshold)
     assert read.regions.keys() == face.regions.keys()
 

@@ -2,7 +2,14 @@ import numpy as np
 import pytest
 import torch
 
-from trainer.training.networks import ConvFaceNet, build_network, conv_output_hw, multiply_adds, pca_basis
+from trainer.training.networks import (
+    ConvFaceNet,
+    build_network,
+    component_scales,
+    conv_output_hw,
+    multiply_adds,
+    pca_basis,
+)
 
 PAPER_TABLE = [("conv1a", 1, 64, 2), ("conv1b", 64, 64, 1), ("conv2a", 64, 96, 2), ("conv2b", 96, 96, 1),
                ("conv3a", 96, 144, 2), ("conv3b", 144, 144, 1), ("conv4a", 144, 216, 2), ("conv4b", 216, 216, 1),
@@ -56,6 +63,10 @@ def test_he_init_and_pca_output_layer():
     assert variances[:5].sum() / variances.sum() > 0.999 and np.all(np.diff(variances[:5]) <= 0)
     net.set_pca_output(mean, basis)
     np.testing.assert_array_equal(net.output.weight.detach().numpy(), basis.T)
+    scales = component_scales(variances)
+    assert scales[0] == pytest.approx(np.sqrt(variances[0])) and scales[-1] == pytest.approx(1e-3 * scales[0])
+    net.set_pca_output(mean, basis, scales)  # whitened coefficients: the layer holds the components' spread
+    np.testing.assert_allclose(net.output.weight.detach().numpy(), (basis * scales[:, None]).T, rtol=1e-6)
     np.testing.assert_array_equal(net.output.bias.detach().numpy(), mean)
     with pytest.raises(ValueError, match="do not fit"):
         net.set_pca_output(mean[:-3], basis[:, :-3])

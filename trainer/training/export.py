@@ -25,7 +25,7 @@ from torch import nn
 from protocol.model_card import ModelCard
 from protocol.topology import topology_hash
 from trainer.training.confidence import DEFINITION, calibrate_threshold, coefficient_stats
-from trainer.training.networks import COEFF_COUNT, ConvFaceNet, pca_basis
+from trainer.training.networks import COEFF_COUNT, ConvFaceNet, component_scales, pca_basis
 
 OPSET = 17
 ROUND_TRIP_TOLERANCE_CM = 1e-4
@@ -153,7 +153,7 @@ def make_test_model(path, template_mesh, input_hw=(60, 80), seed=0, *, actor="te
 
     The output layer holds a 160-component PCA of random smooth deformations of `template_mesh`
     (a trainer.actordir.Mesh or anything with .vertices/.triangles/.mask/.regions); the fc layer is
-    rescaled so that blurry pictures give coefficients of the PCA's own spread, i.e. plausible faces.
+    rescaled so that blurry pictures give unit-variance coefficients, i.e. faces of the PCA's own spread.
     """
     rng = np.random.default_rng(seed)
     rest = np.asarray(template_mesh.vertices, np.float32)
@@ -171,13 +171,13 @@ def make_test_model(path, template_mesh, input_hw=(60, 80), seed=0, *, actor="te
     mean, basis, variances = pca_basis(random_smooth_deformations(rest, 2 * COEFF_COUNT + 40, rng), COEFF_COUNT)
     torch.manual_seed(seed)
     net = ConvFaceNet(vertex_count, (h, w), width=width)
-    net.set_pca_output(mean, basis)
+    net.set_pca_output(mean, basis, component_scales(variances))
     net.set_whitening(127.5, 64.0)
     net.eval()
     with torch.no_grad():
         _, coeffs = net(torch.from_numpy(_smooth_images(64, (h, w), rng)))
         spread = coeffs.std(dim=0).clamp_min(1e-6)
-        scale = torch.from_numpy(np.sqrt(variances)) / spread
+        scale = 1.0 / spread  # whitened coefficients: the output layer holds the components' spread
         net.fc.weight.mul_(scale[:, None])
         net.fc.bias.copy_(scale * (net.fc.bias - coeffs.mean(dim=0)))
         train_coeffs = net(torch.from_numpy(_smooth_images(128, (h, w), rng)))[1].numpy()

@@ -121,14 +121,23 @@ class ConvFaceNet(nn.Module):
         self.whitening_std.fill_(float(std))
 
     @torch.no_grad()
-    def set_pca_output(self, mean: np.ndarray, basis: np.ndarray) -> None:
-        """Initialise the output layer: weight = basis^T (3V x K), bias = mean mesh (3V). Stays trainable."""
+    def set_pca_output(self, mean: np.ndarray, basis: np.ndarray, scales: np.ndarray | None = None) -> None:
+        """Initialise the output layer from a PCA: bias = mean mesh (3V), weight = (scales * basis)^T (3V x K).
+
+        With scales = the components' standard deviations the fc layer's targets are whitened (unit
+        variance) coefficients: He-initialised fc outputs start at the right size, and one Adam step
+        (which moves every weight by about the learning rate) perturbs a component in proportion to its
+        spread instead of equally for all. Measured on the synthetic actor's quick run: see the report.
+        The layer stays trainable.
+        """
         k, dims = basis.shape
         if k != self.coeff_count or dims != 3 * self.vertex_count or mean.shape != (dims,):
             raise ValueError(f"PCA basis {basis.shape} / mean {mean.shape} do not fit an output layer of "
                              f"{self.coeff_count} -> {3 * self.vertex_count}")
-        self.output.weight.copy_(torch.from_numpy(np.ascontiguousarray(basis.T)))
+        weight = basis if scales is None else basis * np.asarray(scales, np.float32)[:, None]
+        self.output.weight.copy_(torch.from_numpy(np.ascontiguousarray(weight.T)))
         self.output.bias.copy_(torch.from_numpy(np.ascontiguousarray(mean)))
+
 
     def layer_table(self) -> list[tuple[str, int, int, int]]:
         """(name, in, out, stride) of the conv layers, for the architecture test and the run report."""
@@ -150,6 +159,11 @@ class ConvFaceNet(nn.Module):
         return {"kind": "conv", "vertex_count": self.vertex_count, "input_hw": list(self.input_hw),
                 "width": self.width, "coeff_count": self.coeff_count, "dropout": self.drop.p}
 
+
+def component_scales(variances: np.ndarray, floor: float = 1e-3) -> np.ndarray:
+    """Standard deviations of PCA components, floored at `floor` x the largest (the zero-variance padding)."""
+    std = np.sqrt(np.clip(np.asarray(variances, np.float64), 0, None))
+    return np.maximum(std, floor * max(float(std.max(initial=0.0)), 1e-6)).astype(np.float32)
 
 def build_network(spec: dict) -> ConvFaceNet:
     """Rebuild from `ConvFaceNet.describe()` (checkpoints store it so they open after the code moves on)."""

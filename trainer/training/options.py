@@ -31,6 +31,7 @@ class TrainOptions:
     rampdown_fraction: float = 0.15  # of the epochs, at the end (30 of 200 in the paper)
     aug_rampup_epochs: float = 5.0
     dropout: float = 0.2
+    whiten_coeffs: bool = True  # output layer = PCA basis x component std (False: the orthonormal basis)
     workers: int = 1  # DataLoader worker processes computing augmentation beside the step
     threads: int = 2  # torch intra-op threads on the CPU
     seed: int = 0

@@ -32,7 +32,7 @@ from trainer.training.dataset import (
     worker_init,
 )
 from trainer.training.metrics import loss_to_rmse_mm
-from trainer.training.networks import ConvFaceNet, build_network, pca_basis
+from trainer.training.networks import ConvFaceNet, build_network, component_scales, pca_basis
 from trainer.training.options import TrainOptions
 from trainer.training.runs import (
     RunLog,
@@ -133,17 +133,17 @@ def new_network(options: TrainOptions, actor, train: FrameSet, run_dir: Path, lo
     pca_path = run_dir / "pca.npz"
     if pca_path.is_file():
         with np.load(pca_path) as pca:
-            mean, basis = pca["mean"], pca["basis"]
+            mean, basis, variances = pca["mean"], pca["basis"], pca["variances"]
     else:
         mean, basis, variances = pca_basis(train.vertices, net.coeff_count, seed=options.seed)
-        total = float(np.var(train.vertices.reshape(len(train), -1), axis=0, dtype=np.float64).sum())
+        total = float(np.var(train.vertices.reshape(len(train), -1), axis=0, dtype=np.float64, ddof=1).sum())
         explained = float(variances.sum() / total) if total > 0 else 1.0
         tmp = run_dir / "pca.partial.npz"
         np.savez(tmp, mean=mean, basis=basis, variances=variances, explained=explained)
         tmp.replace(pca_path)
         log(f"PCA output layer: {net.coeff_count} components explain {100 * explained:.3f}% of the training "
             f"meshes' variance")
-    net.set_pca_output(mean, basis)
+    net.set_pca_output(mean, basis, component_scales(variances) if options.whiten_coeffs else None)
     log(f"whitening over {train.images.size:,} training pixels: mean {mean_px:.3f}, std {std_px:.3f}")
     return net
 
