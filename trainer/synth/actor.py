@@ -34,7 +34,6 @@ KIND_SHARE = {"rom": 0.05, "facs": 0.05, "pangram": 0.30, "in_character": 0.60}
 VAL_KIND_SHARE = {"pangram": 1.0 / 3.0, "in_character": 2.0 / 3.0}
 SHOT_FRAMES_RANGE = (100, 2000)
 HEAD_MOTION_AMOUNT = {"rom": 0.6, "facs": 0.6, "pangram": 0.8, "in_character": 1.0}
-TINY_PRESET = {"minutes": 0.05, "source_size": (300, 400)}
 
 
 @dataclass(frozen=True)
