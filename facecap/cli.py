@@ -82,13 +82,18 @@ def run(config: Path, roles: tuple[str, ...], logs: Path):
             time.sleep(0.5)
         while all(n.running for n in nodes):
             time.sleep(0.5)
-        for n in nodes:
-            if not n.running:
-                click.echo(f"{n.name} exited with {n.process.returncode}; last lines:\n{n.log_tail()}", err=True)
+        ended = [n for n in nodes if not n.running]
+        for n in ended:
+            click.echo(f"{n.name} exited with {n.process.returncode}; stopping the others. Last lines:\n"
+                       f"{n.log_tail()}", err=True)
     except KeyboardInterrupt:
+        ended = []
         click.echo("stopping (capture first)")
     finally:
         stop_all(nodes[::-1])
+    failed = [n.name for n in ended if n.process.returncode != 0]
+    if failed:
+        raise click.ClickException(f"{', '.join(failed)} failed; logs in {logs}")
 
 
 @main.command()
