@@ -12,15 +12,16 @@ import cv2
 import pytest
 
 INPUT_HW = (60, 80)
+TINY_ACTOR = {"minutes": 0.05, "source_size": (300, 400)}  # docs/INTERFACES.md's test preset: ~90 frames, seconds
 LONG_VIDEO_REPEATS = 5  # the tiny actor's 93 frames, five times: ~15 s at 30 fps
 
 
 @pytest.fixture(scope="session")
 def actor_dir(tmp_path_factory) -> Path:
-    from trainer.synth.actor import TINY_PRESET, synthesize_actor
+    from trainer.synth.actor import synthesize_actor
 
     out = tmp_path_factory.mktemp("e2e") / "actor"
-    synthesize_actor(out, seed=0, progress=False, **TINY_PRESET)
+    synthesize_actor(out, seed=0, progress=False, **TINY_ACTOR)
     return out
 
 

@@ -164,8 +164,8 @@ def fuzz_control(context: zmq.Context, control: str, rng: np.random.Generator) -
 
 
 def test_garbage_through_a_live_frame_stream_and_at_the_capture_node(long_video, model_path, logs, tmp_path):
-    """Solver on a SUB (latest-only) fed by a real capture node; meanwhile junk goes to every capture socket
-    and a second publisher on the same solver socket sends mutated frames."""
+    """A real capture node feeding a solver while junk subscriptions and raw TCP hit every capture socket
+    (frame PUB, preview PUB, lossless PUSH): the take stays complete and the stream stays clean."""
     rng = np.random.default_rng(1)
     context = zmq.Context.instance()
     frames_port, preview_port, lossless_port = free_port(), free_port(), free_port()

@@ -6,6 +6,7 @@ control socket has no request that writes a file or runs anything.
 
 import hashlib
 import json
+import re
 import shutil
 import subprocess
 import sys
@@ -45,6 +46,10 @@ def keys(tmp_path_factory) -> Path:
     allowed.mkdir()
     for role in ("viewer", "recorder"):  # the engine's key is made but not allowed in
         shutil.copy(directory / f"{role}.key", allowed)
+    allowed = directory / "capture-clients"  # the solver (frames) and the operator's viewer (preview)
+    allowed.mkdir()
+    for role in ("solver", "viewer"):
+        shutil.copy(directory / f"{role}.key", allowed)
     return directory
 
 
@@ -57,7 +62,7 @@ def received_anything(subscriber: Subscriber, within_s: float) -> bool:
 
 
 def test_only_allowed_keys_receive(long_video, model_path, keys, logs, tmp_path):
-    frames_port = free_port()
+    frames_port, preview_port = free_port(), free_port()
     capture_key = keys / "capture.key"
     solver = capture = recorder = viewer = None
     try:
@@ -66,15 +71,16 @@ def test_only_allowed_keys_receive(long_video, model_path, keys, logs, tmp_path)
             curve_clients=str(keys / "solver-clients"), frames_server_key=str(capture_key))
         capture = start("capture", "capture-node run", {
             "source": str(long_video), "model": str(model_path), "publish": tcp(frames_port),
-            "preview": "", "no_progress": True, "curve_secret": str(keys / "capture.key_secret"),
-            "curve_clients": str(keys / "solver.key")}, logs)
+            "preview": tcp(preview_port), "preview_hz": 20, "no_progress": True,
+            "curve_secret": str(keys / "capture.key_secret"), "curve_clients": str(keys / "capture-clients")}, logs)
         recorder = start("recorder", "facecap record", {
             "connect": publish, "control": control, "out": str(tmp_path / "rec"), "frames": 20,
-            "curve_secret": str(keys / "recorder.key_secret"), "curve_server": str(keys / "solver.key")}, logs)
+            "client_key": str(keys / "recorder.key_secret"), "solver_key": str(keys / "solver.key")}, logs)
         viewer = start("viewer", "viewer", {
-            "connect": publish, "control": control, "screenshot": str(tmp_path / "v.png"), "frames": 10,
-            "timeout_s": 40, "size": "160x120", "msaa": "0", "client_key": str(keys / "viewer.key_secret"),
-            "solver_key": str(keys / "solver.key")}, logs)
+            "connect": publish, "control": control, "preview": tcp(preview_port), "screenshot": str(tmp_path / "v.png"),
+            "frames": 30, "timeout_s": 40, "size": "160x120", "msaa": "0",
+            "client_key": str(keys / "viewer.key_secret"), "solver_key": str(keys / "solver.key"),
+            "preview_key": str(capture_key)}, logs)
 
         engine = CurveClient.from_files(keys / "engine.key_secret", keys / "solver.key")
         strangers = {
@@ -82,6 +88,7 @@ def test_only_allowed_keys_receive(long_video, model_path, keys, logs, tmp_path)
                                                                         curve=engine),
             "no key on the vertex stream": Subscriber(publish, ["verts/f32"], latest_only=False),
             "no key on the capture's frames": Subscriber(tcp(frames_port), ["frame"], latest_only=False),
+            "no key on the capture's preview": Subscriber(tcp(preview_port), ["preview"], latest_only=False),
             "engine key on the capture's frames": Subscriber(
                 tcp(frames_port), ["frame"], latest_only=False,
                 curve=CurveClient.from_files(keys / "engine.key_secret", capture_key)),
@@ -108,9 +115,11 @@ def test_only_allowed_keys_receive(long_video, model_path, keys, logs, tmp_path)
     assert not any(leaks.values()), leaks
     index = json.loads((tmp_path / "rec" / "frames.json").read_text())
     assert index["frames"] == 20 and index["decode_errors"] == 0
-    assert "10 frames shown" in log_text(viewer)
+    shown = re.search(r"(\d+) frames shown, status \w+, counts StreamCounts\((.*)\)", log_text(viewer))
+    assert shown and int(shown.group(1)) == 30, viewer.log_tail(20)
+    assert int(dict(kv.split("=") for kv in shown.group(2).split(", "))["previews"]) > 0  # the capture's pictures
     assert stats["frames_solved"] >= 20 and stats["drops_bad_message"] == 0
-    print(f"\ncurve: recorder got {index['frames']} frames, viewer 10; strangers got {leaks}; "
+    print(f"\ncurve: recorder got {index['frames']} frames, viewer {shown.group(2)}; strangers got {leaks}; "
           f"solver solved {stats['frames_solved']}")
 
 
