@@ -397,22 +397,29 @@ def summarise(fps: float, chain: dict, reference: dict, subscribers: int) -> Non
                   chain["rows"], ["capture", "solver", "sub0"])
     print(memory_verdict(chain["rows"], ["capture", "solver", *sub_names]))
     c, s = chain["capture"], chain["solver"]
-    print(f"counts: camera served {chain['served']}; capture captured {c.get('captured')} published "
-          f"{c.get('published')} (source failures {c.get('source_failures')}); solver received {s['frames_received']} "
-          f"solved {s['frames_solved']} skipped {s['frames_skipped']} lost {s['frames_lost']} bad "
-          f"{s['drops_bad_message']}, solve p50 {s['solve_ms_p50']:.1f} ms")
-    print("subscribers: received " + ", ".join(str(len(r["received_s"])) for r in chain["subs"])
-          + "; gaps " + ", ".join(str(r["gaps"]) for r in chain["subs"])
-          + "; decode errors " + str(sum(r["decode_errors"] for r in chain["subs"])))
+    rows = [("camera (MJPEG)", "served", chain["served"]),
+            ("capture-node", "captured / published", f"{c.get('captured')} / {c.get('published')}"),
+            ("capture-node", "source failures", c.get("source_failures")),
+            ("solver-node", "received / solved", f"{s['frames_received']} / {s['frames_solved']}"),
+            ("solver-node", "skipped (newer came) / lost", f"{s['frames_skipped']} / {s['frames_lost']}"),
+            ("solver-node", "bad messages / solve errors", f"{s['drops_bad_message']} / {s['solve_errors']}"),
+            ("solver-node", "solve p50 / p99 ms", f"{s['solve_ms_p50']:.1f} / {s['solve_ms_p99']:.1f}")]
+    for i, r in enumerate(chain["subs"]):
+        rows.append((f"subscriber {i}", "received / gaps / bad", f"{len(r['received_s'])} / {r['gaps']} / "
+                                                                  f"{r['decode_errors']}"))
+    print(f"{'counts':<16}{'':<30}")
+    for stage, what, value in rows:
+        print(f"  {stage:<16}{what:<30}{value}")
     print_windows(f"reference at {fps:g} fps: bare PUB of the same vertex frames -> {subscribers} subscribers",
                   reference["rows"], ["publisher", "sub0"])
     print("reference subscribers: received " + ", ".join(str(len(r["received_s"])) for r in reference["subs"])
           + f" of {reference['sent']} sent; gaps " + ", ".join(str(r["gaps"]) for r in reference["subs"]))
     ch = np.nanmedian([r["p50"] for r in chain["rows"]])
     ref = np.nanmedian([r["p50"] for r in reference["rows"]])
-    p99 = [r["p99"] for r in chain["rows"]]
-    print(f"latency p50 chain / reference: {ch:.1f} / {ref:.2f} ms = {ch / ref:.0f}x (the chain adds JPEG decode, "
-          f"preprocess, two hops and the solve); chain p99 across windows {min(p99):.1f}-{max(p99):.1f} ms")
+    p50, p99 = [r["p50"] for r in chain["rows"]], [r["p99"] for r in chain["rows"]]
+    print(f"latency p50 chain / reference: {ch:.1f} / {ref:.2f} ms = {ch / ref:.1f}x (the chain adds JPEG decode, "
+          f"preprocess, two hops and the solve); across windows chain p50 {min(p50):.1f}-{max(p50):.1f} ms, "
+          f"p99 {min(p99):.1f}-{max(p99):.1f} ms")
 
 
 def main(argv: list[str]) -> int:
