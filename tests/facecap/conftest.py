@@ -8,10 +8,10 @@ import pytest
 
 @pytest.fixture(scope="module")
 def tiny_actor(tmp_path_factory) -> Path:
-    from trainer.synth.actor import TINY_PRESET, synthesize_actor
+    from trainer.synth.actor import synthesize_actor
 
     out = tmp_path_factory.mktemp("facecap") / "actor"
-    synthesize_actor(out, seed=1, progress=False, **TINY_PRESET)
+    synthesize_actor(out, minutes=0.05, seed=1, source_size=(300, 400), progress=False)
     return out
 
 
