@@ -1,4 +1,5 @@
-"""Run benchmarks: `python -m bench` (all) or `python -m bench protocol solver soak`."""
+"""Run benchmarks: `python -m bench` (all, default settings), `python -m bench protocol solver`, or one bench
+with its own options: `python -m bench soak --minutes 10` (see `python -m bench soak --help`)."""
 
 import importlib
 import sys
@@ -7,6 +8,8 @@ BENCHES = ("protocol", "solver", "soak")
 
 
 def main(argv: list[str]) -> int:
+    if argv and argv[0] in BENCHES and any(a.startswith("-") for a in argv[1:]):
+        return importlib.import_module(f"bench.{argv[0]}").main(argv[1:]) or 0
     names = argv or list(BENCHES)
     unknown = [n for n in names if n not in BENCHES]
     if unknown:

@@ -142,9 +142,12 @@ def record(connect, control, out_dir, encoding, frames, idle_stop_s, client_key,
         from protocol.curve import CurveClient
 
         curve = CurveClient.from_files(client_key, solver_key)
-    with tqdm(desc="recorded", unit="frame", total=frames) as bar:
-        result = record_stream(connect, control, out_dir, encoding=encoding, frames=frames, idle_stop_s=idle_stop_s,
-                               curve=curve, progress=bar)
+    try:
+        with tqdm(desc="recorded", unit="frame", total=frames) as bar:
+            result = record_stream(connect, control, out_dir, encoding=encoding, frames=frames,
+                                   idle_stop_s=idle_stop_s, curve=curve, progress=bar)
+    except (OSError, TimeoutError) as error:
+        raise click.ClickException(str(error)) from None
     click.echo(f"recorded {result.frames} frames to {result.cache_path} (gaps {result.sequence_gaps}, "
                f"restarts {result.restarts}, latency p50 {result.latency_ms_p50:.1f} ms p99 {result.latency_ms_p99:.1f} ms)")
 

@@ -5,6 +5,7 @@ It is a client like any engine: it learns the topology through describe and neve
 solver's files. A crash leaves `*.partial` files, never a cache that looks complete.
 """
 
+import contextlib
 import json
 import signal
 import threading
@@ -20,6 +21,10 @@ from protocol.sockets import ControlClient, ControlTimeout, Subscriber
 from protocol.vertices import decode_vertices
 from trainer.actordir import Mesh, PC2Writer, write_obj
 from trainer.actordir.atomic import atomic_write
+
+
+class RecorderError(OSError):
+    """Recording stopped because the disk refused a write; what was recorded before it stays readable."""
 
 
 @dataclass
@@ -56,9 +61,13 @@ def record_stream(connect: str, control: str, out_dir: str | Path, *, encoding: 
     out_dir.mkdir(parents=True, exist_ok=True)
     describe = describe_solver(control, describe_timeout_s, curve)
     vertex_count = describe.rest.shape[0]
-    write_obj(out_dir / "mesh.obj", Mesh(vertices=describe.rest, triangles=describe.triangles.astype(np.int32),
-                                         mask=describe.mask.astype(bool), regions=dict(describe.regions)),
-              header=f"facecap recorder: template of model {describe.model_id} (cm)")
+    try:
+        write_obj(out_dir / "mesh.obj", Mesh(vertices=describe.rest, triangles=describe.triangles.astype(np.int32),
+                                             mask=describe.mask.astype(bool), regions=dict(describe.regions)),
+                  header=f"facecap recorder: template of model {describe.model_id} (cm)")
+    except OSError as error:
+        raise RecorderError(f"{out_dir / 'mesh.obj'}: cannot write the template ({error.strerror or error}); "
+                            f"nothing recorded") from None
     stop = {"now": False}
 
     def request_stop(*_):
@@ -90,8 +99,13 @@ def record_stream(connect: str, control: str, out_dir: str | Path, *, encoding: 
                     # holds one topology only, so stop rather than mix meshes.
                     break
                 last_data_s = now_s
-                cache.append(decode_vertices(message, describe)[None])
-                stream.append(raw, t_recv_ns)
+                try:
+                    cache.append(decode_vertices(message, describe)[None])
+                    stream.append(raw, t_recv_ns)
+                except OSError as error:
+                    raise RecorderError(
+                        f"{out_dir}: cannot write frame {len(seqs)} ({error.strerror or error}); the {len(seqs)} "
+                        f"frames before it stay in vertices.pc2.partial and stream.fcrec") from None
                 seqs.append(message.source_seq)
                 capture_ns.append(message.header.t_capture_ns)
                 latency_ms.append((t_recv_ns - message.header.t_capture_ns) / 1e6)
@@ -102,12 +116,14 @@ def record_stream(connect: str, control: str, out_dir: str | Path, *, encoding: 
     finally:
         for sig, handler in previous.items():
             signal.signal(sig, handler)
-        stream.close()
+        with contextlib.suppress(OSError):  # a full disk was already reported above
+            stream.close()
         # An empty or interrupted-by-error cache stays a .partial: it must never look like a take.
         if finished and seqs:
             cache.close()
         else:
-            cache.abandon()
+            with contextlib.suppress(OSError):
+                cache.abandon()
     index_path = out_dir / "frames.json"
     lat = np.asarray(latency_ms) if latency_ms else np.asarray([np.nan])
     result = RecorderResult(cache_path=str(out_dir / "vertices.pc2"), stream_path=str(out_dir / "stream.fcrec"),

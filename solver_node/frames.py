@@ -35,11 +35,3 @@ def vertex_frames(encodings: list[str], header: Header, vertices: np.ndarray, co
                                   model_id=model_id, topology_hash=topology, source_stream=source_stream,
                                   source_seq=source_seq, confidence=confidence))
     return frames
-
-
-def decode_vertices(frame: VertexFrame, basis: np.ndarray, mean: np.ndarray) -> np.ndarray:
-    """(V, 3) float32 cm from any encoding; "pca" needs the describe reply's basis (K, 3V) and mean (3V)."""
-    if frame.encoding == "pca":
-        flat = np.asarray(mean, np.float32) + np.asarray(frame.data, np.float32) @ np.asarray(basis, np.float32)
-        return flat.reshape(-1, 3)
-    return np.asarray(frame.data, np.float32)

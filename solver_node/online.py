@@ -33,6 +33,12 @@ POLL_MS = 100  # how often idle threads look at the stop flag
 SAME_HOST_LATENCY_LIMIT_NS = 3600 * 10**9  # a larger capture-to-publish gap means clocks of different hosts
 
 
+# Lossless mode queues this many vertex frames per subscriber (~170 MB at 7k vertices f32, about a
+# minute at 30 fps) before ZeroMQ drops for that subscriber alone: a stalled client then shows
+# sequence gaps instead of growing the solver's memory without bound (measured: +240 MB per 3000 frames).
+LOSSLESS_PUBLISH_HWM = 2048
+
+
 @dataclass
 class OnlineConfig:
     frames: str = "tcp://127.0.0.1:5550"
@@ -115,7 +121,8 @@ class OnlineSolver:
                 self._frames = Puller(cfg.frames, bind=cfg.frames_bind, curve=cfg.frames_curve,
                                       rcvhwm=max(1, cfg.lossless_queue), context=self._context)
             self._publisher = Publisher(cfg.publish, curve=cfg.server_curve, context=self._context,
-                                        stream=self.stream_id, sndhwm=0 if cfg.lossless else 256)
+                                        stream=self.stream_id,
+                                        sndhwm=LOSSLESS_PUBLISH_HWM if cfg.lossless else 256)
             self._control = ControlServer(self._handle_request, cfg.control, curve=cfg.server_curve,
                                           context=self._context, stream=self.stream_id, node=self.node_name)
         except zmq.ZMQError as error:

@@ -250,8 +250,6 @@ def test_full_disk_under_the_take_is_a_clear_error_and_the_take_stays_readable(l
           f"{[line for line in output.splitlines() if 'disk full' in line][0]}")
 
 
-@pytest.mark.xfail(strict=True, reason="facecap/cli.py `record` lets the OSError out as a traceback (facecap/ is the "
-                                       "lead's; reported); the stream file itself stays whole (test below)")
 def test_full_disk_under_the_recorder_is_a_clear_error_and_no_complete_looking_cache(model_path, logs, small_disk):
     tiny_disk = small_disk("1m")  # room for mesh.obj (~0.5 MB) and a few vertex frames (84 kB each)
 

@@ -17,8 +17,8 @@ from protocol import (
     VertexFrame,
     encode,
 )
+from protocol.vertices import decode_vertices
 from solver_node.confidence import ConfidenceScorer
-from solver_node.frames import decode_vertices
 from solver_node.model import SolverModel
 from solver_node.online import OnlineConfig, OnlineSolver
 from tests.solver.conftest import INPUT_HW
@@ -97,7 +97,7 @@ def test_lossless_every_frame_in_order_all_encodings(model, context):
                 assert m.header.timecode == frame.header.timecode
                 assert m.topology_hash == model.card.topology_hash and m.model_id == model.card.model_id
                 assert m.solve_ns > 0 and m.t_publish_ns >= m.header.t_capture_ns
-            decoded = np.stack([decode_vertices(m, describe.basis, describe.mean) for m in messages])
+            decoded = np.stack([decode_vertices(m, describe) for m in messages])
             tolerance = {"f32": 1e-5, "f16": 2e-2, "pca": 1e-4}[encoding]
             np.testing.assert_allclose(decoded, want_vertices, atol=tolerance, err_msg=encoding)
             np.testing.assert_allclose([m.confidence for m in messages], want_confidence, rtol=1e-4)
