@@ -146,7 +146,7 @@ def export(run_dir, actor_dir, out):
 @click.argument("actor_dir", required=False, type=click.Path(exists=True, file_okay=False, path_type=Path))
 @click.option("--frames", default=256, type=click.IntRange(min=1), help="Training frames used for calibration.")
 @click.option("--keep-output-float/--quantize-output", default=True,
-              help="Keep the PCA output layer in float32.")
+              help="Keep the fc and PCA output layers in float32.")
 @click.option("--config", type=click.Path(exists=True, dir_okay=False), help="TOML file with frames/keep_output_float keys.")
 @_clear_errors
 def calibrate(run_dir, actor_dir, frames, keep_output_float, config):

@@ -2,8 +2,8 @@
 
 onnxruntime.quantization.quantize_static with a CalibrationDataReader over an even sample of the run's
 preprocessed training frames (the same cache training used). The output layer (the PCA basis, 160 -> 3V)
-stays in float: its weights are the basis clients decode coefficient streams with, and int8 there would
-add error on every vertex for little speed. Writes model_int8.onnx (card quantization = "int8-qdq") and
+and the fc layer before it stay in float: the output weights are the basis clients decode coefficient
+streams with, and int8 in these two layers adds error on every vertex for little speed. Writes model_int8.onnx (card quantization = "int8-qdq") and
 calibrate.json with the RMSE it adds on the validation frames, in mm.
 
 Must never: calibrate on validation frames (that would flatter the added error), or replace model.onnx.
@@ -47,10 +47,14 @@ class FrameReader(CalibrationDataReader):
         self.position = 0
 
 
-def output_layer_nodes(model: onnx.ModelProto) -> list[str]:
-    """The Gemm/MatMul (and its Add) that produce the vertices: the PCA output layer."""
-    names = [n.name for n in model.graph.node if n.op_type in ("Gemm", "MatMul", "Add") and "output" in n.name]
-    return names
+def head_nodes(model: onnx.ModelProto) -> list[str]:
+    """The fc (flatten -> 160) and output (160 -> 3V) Gemms: kept in float by default.
+
+    Both are small (under 2% of the multiply-adds at 120x160) but every vertex depends on them; measured on
+    the synthetic actor's quick run, int8 there added most of the quantisation error.
+    """
+    return [n.name for n in model.graph.node
+            if n.op_type in ("Gemm", "MatMul", "Add") and ("/output/" in n.name or "/fc/" in n.name)]
 
 
 def quantize_model(float_path, out_path, calibration_images: np.ndarray, keep_output_float: bool = True) -> Path:
@@ -62,7 +66,7 @@ def quantize_model(float_path, out_path, calibration_images: np.ndarray, keep_ou
             quant_pre_process(str(float_path), str(prepared), skip_symbolic_shape=True)
         except Exception:  # pre-processing only helps; the float model itself is valid input
             prepared = float_path
-        exclude = output_layer_nodes(onnx.load(str(prepared))) if keep_output_float else []
+        exclude = head_nodes(onnx.load(str(prepared))) if keep_output_float else []
         quantized = Path(tmp) / "quantized.onnx"
         quantize_static(str(prepared), str(quantized), FrameReader(calibration_images), quant_format=QuantFormat.QDQ,
                         per_channel=True, activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8,
