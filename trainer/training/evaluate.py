@@ -85,7 +85,8 @@ def evaluate_run(run_dir, actor_dir=None, model: str = "model.onnx", worst: int 
     per_frame = metrics.per_frame_rmse_mm(pred, val.vertices, animated)
     mean_face = np.broadcast_to(pca_mean.reshape(1, -1, 3), val.vertices.shape)
     floor = metrics.pca_reconstruction(val.vertices, pca_mean, pca_basis)
-    plot_dir = run_dir / "plots"
+    suffix = "" if model == "model.onnx" else "-" + Path(model).stem
+    plot_dir = run_dir / f"plots{suffix}"  # an int8 evaluation must not overwrite the fp32 figures
     paths = {"per_frame_rmse": plots.per_frame_error(
         per_frame, val.shot_slices(), plot_dir / "per_frame_rmse.png",
         {"mean face": metrics.per_frame_rmse_mm(mean_face, val.vertices, animated),
@@ -100,13 +101,12 @@ def evaluate_run(run_dir, actor_dir=None, model: str = "model.onnx", worst: int 
     paths["worst_frames"] = plots.error_heat_maps(card.rest, _front_triangles(card.rest, card.triangles), errors,
                                                   labels, plot_dir / "worst_frames.png")
     figures["plots"] = {k: str(v) for k, v in paths.items()}
-    suffix = "" if model == "model.onnx" else "-" + Path(model).stem
     write_json(run_dir / f"eval{suffix}.json", figures)
     report = _report(run_dir, card, figures, records)
     (run_dir / f"report{suffix}.partial.md").write_text(report)
     (run_dir / f"report{suffix}.partial.md").replace(run_dir / f"report{suffix}.md")
     log(f"eval {model_path.name}: val RMSE {figures['rmse_mm']:.3f} mm (mean face {figures['mean_face_rmse_mm']:.3f}, "
-        f"PCA floor {figures['pca_floor_rmse_mm']:.3f}) over {figures['frames']} frames; report {run_dir / 'report.md'}")
+        f"PCA floor {figures['pca_floor_rmse_mm']:.3f}) over {figures['frames']} frames; report {run_dir / f'report{suffix}.md'}")
     return figures
 
 
@@ -142,5 +142,5 @@ def _report(run_dir: Path, card: ModelCard, f: dict, records: list[dict]) -> str
         lines += [f"Training: {len(records)} epochs, {total_s / 60:.1f} min of steps, "
                   f"{np.mean([r['frames_per_s'] for r in records]):.1f} training frames/s; final train loss "
                   f"{records[-1]['train_loss_cm2']:.5f} cm^2, val loss {records[-1]['val_loss_cm2']:.5f} cm^2.", ""]
-    lines += [f"![{name}](plots/{Path(p).name})" for name, p in f["plots"].items()]
+    lines += [f"![{name}]({Path(p).parent.name}/{Path(p).name})" for name, p in f["plots"].items()]
     return "\n".join(lines) + "\n"
