@@ -131,6 +131,13 @@ def test_calibrate_makes_an_int8_qdq_model(tiny_run):
     assert card.quantization == "int8-qdq" and card.model_id.endswith("-int8")
     assert np.isfinite(result["added_rmse_mm"]) and result["int8_vs_fp32_rmse_mm"] < result["fp32_rmse_mm"]
     assert json.loads((tiny_run / "calibrate.json").read_text())["calibration_frames"] == 32
+    from trainer.training.evaluate import evaluate_run
+
+    before = (tiny_run / "plots" / "worst_frames.png").stat().st_mtime_ns
+    figures = evaluate_run(tiny_run, model="model_int8.onnx", log=lambda *_: None)
+    assert figures["quantization"] == "int8-qdq" and figures["rmse_mm"] == pytest.approx(result["int8_rmse_mm"], rel=1e-4)
+    assert (tiny_run / "plots-model_int8" / "worst_frames.png").is_file()
+    assert (tiny_run / "plots" / "worst_frames.png").stat().st_mtime_ns == before
 
 
 def test_cli_fit_eval_export(small_actor, tmp_path, tiny_run):
