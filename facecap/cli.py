@@ -34,8 +34,10 @@ def main():
               help="Where the actor, runs, take, caches and screenshots go (reused when the options match).")
 @click.option("--minutes", type=click.FloatRange(min=0.05), default=2.0, help="Synthetic actor length.")
 @click.option("--seed", type=int, default=0, help="Seed of the synthetic actor and the fit.")
-@click.option("--width", type=click.IntRange(min=64), default=1200, help="Centre-camera frame width, px.")
-@click.option("--height", type=click.IntRange(min=64), default=1600, help="Centre-camera frame height, px.")
+# Half the paper's 1200 x 1600 by default: llvmpipe renders a quarter of the pixels ~3x faster, which keeps a
+# cold demo inside 20 minutes on two cores, and the network sees the same 4:3 crop scaled to its input either way.
+@click.option("--width", type=click.IntRange(min=64), default=600, help="Centre-camera frame width, px (paper: 1200).")
+@click.option("--height", type=click.IntRange(min=64), default=800, help="Centre-camera frame height, px (paper: 1600).")
 @click.option("--preset", default="quick", help="Training preset (trainer/presets).")
 @click.option("--shot", default=None, help="Held-out shot to replay [default: the longest validation shot].")
 @click.option("--int8/--no-int8", default=True, help="Calibrate an int8 model and solve with it.")

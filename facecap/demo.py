@@ -30,8 +30,8 @@ class DemoOptions:
     workdir: Path
     minutes: float = 2.0
     seed: int = 0
-    width: int = 1200
-    height: int = 1600
+    width: int = 600
+    height: int = 800
     preset: str = "quick"
     shot: str | None = None  # held-out shot to replay; default: the longest val shot
     int8: bool = True
