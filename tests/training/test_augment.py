@@ -70,3 +70,17 @@ def test_validation_prediction_is_never_augmented():
     with torch.no_grad():
         direct = net.eval()(torch.from_numpy(val.images[:, None]))[1].numpy()
     np.testing.assert_allclose(c1, direct, atol=1e-6)
+
+
+def test_spawned_workers_reopen_the_cache_instead_of_copying_it(tmp_path):
+    import pickle
+
+    path = tmp_path / "frames.npy"
+    np.save(path, np.random.default_rng(0).integers(0, 256, (50, 48, 64), dtype=np.uint8))
+    cache = np.load(path, mmap_mode="r")
+    frames = TrainFrames(cache, AugmentRanges(), seed=0)
+    blob = pickle.dumps(frames)
+    assert len(blob) < 2000  # the path, not 150 KB of pixels
+    copy = pickle.loads(blob)
+    assert isinstance(copy.images, np.memmap)
+    np.testing.assert_array_equal(copy[(7, 0, 0.0)][0][0].numpy(), cache[7])

@@ -182,6 +182,20 @@ class TrainFrames(torch.utils.data.Dataset):
     def __len__(self) -> int:
         return len(self.images)
 
+    def __getstate__(self):
+        # Workers are spawned (see train.py): pickling a memory-mapped cache would copy every frame into
+        # every worker, so a worker re-opens the cache file instead.
+        state = dict(self.__dict__)
+        if isinstance(self.images, np.memmap) and self.images.filename:
+            state["images"] = ("npy-memmap", str(self.images.filename))
+        return state
+
+    def __setstate__(self, state):
+        images = state["images"]
+        if isinstance(images, tuple) and images[0] == "npy-memmap":
+            state["images"] = np.load(images[1], mmap_mode="r")
+        self.__dict__.update(state)
+
     def __getitem__(self, key):
         index, epoch, strength = key
         image = augment(np.array(self.images[index]), strength, self.ranges, sample_rng(self.seed, epoch, index))
