@@ -16,7 +16,6 @@ import os
 import struct
 import threading
 import time
-import tomllib
 import zlib
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -24,6 +23,7 @@ from pathlib import Path
 
 import click
 
+from protocol.config_file import config_option
 from protocol.errors import ProtocolError
 from protocol.messages import MAX_MESSAGE_BYTES, decode
 
@@ -296,27 +296,6 @@ def replay(path: str | Path, publisher, speed: float | None = 1.0, stop: threadi
 # --- command line ---------------------------------------------------------------------------------
 
 
-def _load_config(ctx: click.Context, _param, value):
-    """Eager --config: the TOML file's keys become the command's defaults, so flags still override them."""
-    if value is None:
-        return value
-    try:
-        data = tomllib.loads(Path(value).read_text(encoding="utf-8"))
-    except (OSError, tomllib.TOMLDecodeError) as error:
-        raise click.BadParameter(f"{value}: {error}") from None
-    known = {p.name for p in ctx.command.params}
-    unknown = sorted(k for k in data if k.replace("-", "_") not in known)
-    if unknown:
-        raise click.BadParameter(f"{value}: unknown keys {unknown}; known: {sorted(known - {'config'})}")
-    ctx.default_map = {**(ctx.default_map or {}), **{k.replace("-", "_"): v for k, v in data.items()}}
-    return value
-
-
-def _config_option(command):
-    return click.option("--config", type=click.Path(exists=True, dir_okay=False), callback=_load_config,
-                        is_eager=True, expose_value=False, help="TOML file of option values (flags override).")(command)
-
-
 @click.group()
 def cli() -> None:
     """Record a facecap stream to a .fcrec file, replay it, or inspect one."""
@@ -332,7 +311,7 @@ def cli() -> None:
               help="Our NAME.key_secret, for a CURVE publisher.")
 @click.option("--curve-server", type=click.Path(exists=True, dir_okay=False), default=None,
               help="The publisher's public NAME.key.")
-@_config_option
+@config_option()
 def record_command(out, endpoint, topics, seconds, curve_secret, curve_server) -> None:
     """Record every message of TOPIC(s) from ENDPOINT into OUT (appends if OUT exists)."""
     from protocol.curve import CurveClient
@@ -356,7 +335,7 @@ def record_command(out, endpoint, topics, seconds, curve_secret, curve_server) -
               help="Pace relative to the original; 0 = as fast as possible.")
 @click.option("--wait-s", type=click.FloatRange(min=0), default=1.0, show_default=True,
               help="Pause after binding so subscribers can connect before the first message.")
-@_config_option
+@config_option()
 def replay_command(recording, bind, speed, wait_s) -> None:
     """Publish RECORDING's messages again, unchanged (original stream ids, seqs and capture times)."""
     from protocol.sockets import Publisher

@@ -158,4 +158,4 @@ def test_record_and_replay_commands(tmp_path):
     bad = tmp_path / "bad.toml"
     bad.write_text("sekonds = 1\n")
     result = CliRunner().invoke(cli, ["record", str(out), "--config", str(bad)])
-    assert result.exit_code != 0 and "unknown keys ['sekonds']" in result.output
+    assert result.exit_code != 0 and "unknown key 'sekonds'" in result.output

@@ -78,7 +78,6 @@ def _write_json(target: str, actor_dir: str, problems) -> None:
         fh.write(text + "\n")
 
 
-_config_option = config_option  # older name, still imported by trainer.synth.cli
 
 
 def summary(actor) -> str:

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 import click
 
-from trainer.actordir.cli import _config_option
+from protocol.config_file import config_option
 
 
 @click.command(context_settings={"show_default": True, "help_option_names": ["-h", "--help"]})
@@ -25,7 +25,7 @@ from trainer.actordir.cli import _config_option
               help="Frame video codec: ffv1 is lossless, h264 ~15x smaller.")
 @click.option("--overwrite/--no-overwrite", default=False, help="Replace an existing actor in OUT_DIR.")
 @click.option("--progress/--no-progress", default=True, help="Show a progress bar.")
-@_config_option()
+@config_option()
 def synth(out_dir, minutes, seed, width, height, fps, val_fraction, name, codec, overwrite, progress):
     """Write a synthetic actor (rendered centre-camera frames + ground-truth vertices) to OUT_DIR."""
     from trainer.synth.actor import describe, synthesize_actor
