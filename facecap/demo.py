@@ -76,11 +76,21 @@ def ensure_actor(opts: DemoOptions) -> Path:
     return actor
 
 
+def _preset_digest(preset: str) -> str | None:
+    """A changed preset file must retrain: the cache is keyed by its content, not only its name."""
+    import hashlib
+
+    import trainer
+
+    path = Path(trainer.__file__).parent / "presets" / f"{preset}.toml"
+    return hashlib.sha256(path.read_bytes()).hexdigest() if path.exists() else None
+
+
 def ensure_model(opts: DemoOptions, actor: Path) -> Path:
     runs = opts.workdir / "runs"
     stamp = opts.workdir / "run.stamp.json"
     want = {"actor": json.loads((opts.workdir / "actor.stamp.json").read_text()), "preset": opts.preset,
-            "seed": opts.seed, "int8": opts.int8}
+            "preset_sha256": _preset_digest(opts.preset), "seed": opts.seed, "int8": opts.int8}
     try:
         cached = json.loads(stamp.read_text())
     except (OSError, json.JSONDecodeError):
@@ -173,19 +183,37 @@ def run_chain(opts: DemoOptions, actor_dir: Path, run_dir: Path) -> dict:
     index = recording / "frames.json"
     if recorder.process.returncode != 0 or not index.exists():
         raise SystemExit(f"[demo] the recorder failed:\n{recorder.log_tail()}\nsolver log:\n{nodes[0].log_tail()}")
-    return summarize(actor, shot, take, json.loads(index.read_text()), solver_stats, screenshot, run_dir, live)
+    # Offline, as on the farm: every frame of the take, in order, then a review strip against the truth.
+    batch = live / "batch"
+    _run("batch-solve the take", [_tool("solver-node"), "batch", "--model", str(model), str(take), "--out", str(batch),
+                                  "--no-progress"], live)
+    strip = live / "strip.png"
+    _run("review strip", [_tool("viewer"), "strip", str(batch / "take.pc2"), "--mesh", str(recording / "mesh.obj"),
+                          "--reference", str(shot.vertices_path), "--out", str(strip), "--frames", "6",
+                          "--views", "0,60"], live)
+    summary = summarize(actor, shot, take, json.loads(index.read_text()), solver_stats, screenshot, run_dir, live)
+    summary["batch_rmse_mm"] = round(stream_rmse_mm(actor, shot, batch / "take.pc2", np.arange(shot.frame_count)), 3)
+    summary["paths"].update({"batch_cache": str(batch / "take.pc2"), "review_strip": str(strip)})
+    (live / "summary.json").write_text(json.dumps(summary, indent=2, default=str))
+    return summary
+
+
+def stream_rmse_mm(actor, shot, cache_path, seqs: np.ndarray) -> float:
+    """Paper's RMSE (animated vertices, Euclidean, mm) of a cache whose i-th sample is shot frame seqs[i]."""
+    from trainer.actordir import read_pc2
+
+    truth = shot.vertices()
+    got = np.asarray(read_pc2(cache_path))
+    inside = seqs < len(truth)
+    mask = actor.template.mask
+    err_cm = np.linalg.norm(got[inside][:, mask] - truth[seqs[inside]][:, mask], axis=-1)
+    return float(np.sqrt(np.mean(err_cm**2))) * 10
 
 
 def summarize(actor, shot, take, result, solver_stats, screenshot, run_dir, live) -> dict:
     from capture_node.take import TakeReader
-    from trainer.actordir import read_pc2
 
-    truth = shot.vertices()
-    got = read_pc2(result["cache_path"])
     seqs = np.asarray(result["source_seq"], dtype=np.int64)
-    inside = seqs < len(truth)
-    mask = actor.template.mask
-    err_cm = np.linalg.norm(np.asarray(got)[inside][:, mask] - truth[seqs[inside]][:, mask], axis=-1)
     taken = TakeReader(take)
     summary = {
         "shot": shot.name, "shot_frames": shot.frame_count,
@@ -194,13 +222,12 @@ def summarize(actor, shot, take, result, solver_stats, screenshot, run_dir, live
         "frames_lost_before_solver": solver_stats.get("frames_lost"),
         "frames_received": result["frames"], "sequence_gaps": result["sequence_gaps"],
         "latency_ms_p50": round(result["latency_ms_p50"], 2), "latency_ms_p99": round(result["latency_ms_p99"], 2),
-        "stream_rmse_mm": round(float(np.sqrt(np.mean(err_cm**2))) * 10, 3),
+        "stream_rmse_mm": round(stream_rmse_mm(actor, shot, result["cache_path"], seqs), 3),
         "solver_stats": solver_stats,
         "paths": {"viewer_screenshot": str(screenshot), "plots": str(run_dir / "plots"),
                   "report": str(run_dir / "report.md"), "cache": result["cache_path"], "stream": result["stream_path"],
                   "take": str(take), "logs": str(live)},
     }
-    (live / "summary.json").write_text(json.dumps(summary, indent=2, default=str))
     return summary
 
 
@@ -212,7 +239,8 @@ def print_summary(summary: dict) -> None:
     print(f"frames solved         {s['frames_solved']}   skipped (stale, latest-only): {s['frames_skipped']}")
     print(f"frames received       {s['frames_received']}   sequence gaps: {s['sequence_gaps']}")
     print(f"end-to-end latency    p50 {s['latency_ms_p50']} ms   p99 {s['latency_ms_p99']} ms (capture stamp -> recorder)")
-    print(f"stream RMSE vs truth  {s['stream_rmse_mm']} mm over received frames")
+    print(f"stream RMSE vs truth  {s['stream_rmse_mm']} mm over received frames (live, latest-only)")
+    print(f"batch RMSE vs truth   {s['batch_rmse_mm']} mm over every frame of the take (solver-node batch)")
     for name, path in s["paths"].items():
         print(f"{name:<22}{path}")
     print("======================================================")

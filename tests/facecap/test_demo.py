@@ -35,6 +35,10 @@ def test_demo_runs_the_whole_chain_and_a_second_run_reuses_the_cache(tmp_path):
     assert 0 < summary["latency_ms_p50"] <= summary["latency_ms_p99"]
     picture = np.asarray(Image.open(summary["paths"]["viewer_screenshot"]))
     assert picture.ndim == 3 and picture.std() > 5  # a rendered face and HUD, not a blank frame
+    # Offline path: every frame of the take solved in batch, and a review strip rendered from it.
+    assert np.isfinite(summary["batch_rmse_mm"]) and summary["batch_rmse_mm"] > 0
+    strip = np.asarray(Image.open(summary["paths"]["review_strip"]))
+    assert strip.shape[1] > strip.shape[0] and strip.std() > 5
     for plot in ("convergence.png", "per_frame_rmse.png", "worst_frames.png"):
         assert (Path(summary["paths"]["plots"]) / plot).exists()
 
