@@ -75,7 +75,59 @@ def write_pc2(path, vertices, start_frame: float = 0.0, sample_rate: float = 1.0
         writer.append(vertices)
 
 
-class PC2Writer:
+class _StreamingCache:
+    """Frames appended to `<path>.partial`; close() writes the final header, fsyncs and renames to `path`,
+    so a half-written cache never looks complete. Subclasses say where the header goes."""
+
+    sample_count: int
+    point_count: int
+
+    def _final_header(self) -> tuple[int, bytes]:
+        """(offset, bytes) to write over the provisional header once the sample count is known."""
+        raise NotImplementedError
+
+    def append(self, frames) -> None:
+        """Append one (V,3) sample or a (T,V,3) block."""
+        if self._fh is None:
+            raise PointCacheError(f"{self.path}: writer already closed")
+        frames = np.asarray(frames)
+        if frames.ndim == 2:
+            frames = frames[None]
+        if frames.ndim != 3 or frames.shape[1:] != (self.point_count, 3):
+            raise PointCacheError(f"{self.path}: samples must be (T, {self.point_count}, 3), got {frames.shape}")
+        self._fh.write(np.ascontiguousarray(frames, dtype="<f4").tobytes())
+        self.sample_count += len(frames)
+
+    def close(self) -> None:
+        if self._fh is None:
+            return
+        offset, header = self._final_header()
+        self._fh.seek(offset)
+        self._fh.write(header)
+        self._fh.flush()
+        os.fsync(self._fh.fileno())
+        self._fh.close()
+        self._fh = None
+        commit(self.partial, self.path)
+
+    def abandon(self) -> None:
+        """Stop without completing: the .partial stays on disk (PC2Writer can resume it)."""
+        if self._fh is not None:
+            self._fh.flush()
+            self._fh.close()
+            self._fh = None
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, exc_type, *exc):
+        if exc_type is None:
+            self.close()
+        else:
+            self.abandon()
+
+
+class PC2Writer(_StreamingCache):
     """Streams samples into `<path>.partial`; close() fixes the sample count and renames to `path`.
 
     resume=True continues an interrupted `.partial` (same point count, start frame and rate): the
@@ -127,53 +179,18 @@ class PC2Writer:
     def _write_header(self):
         self._fh.write(PC2_HEADER.pack(PC2_MAGIC, PC2_VERSION, self.point_count, self.start_frame, self.sample_rate, 0))
 
-    def append(self, frames) -> None:
-        """Append one (V,3) sample or a (T,V,3) block."""
-        if self._fh is None:
-            raise PointCacheError(f"{self.path}: writer already closed")
-        frames = np.asarray(frames)
-        if frames.ndim == 2:
-            frames = frames[None]
-        if frames.ndim != 3 or frames.shape[1:] != (self.point_count, 3):
-            raise PointCacheError(f"{self.path}: samples must be (T, {self.point_count}, 3), got {frames.shape}")
-        self._fh.write(np.ascontiguousarray(frames, dtype="<f4").tobytes())
-        self.sample_count += len(frames)
-
     def flush(self) -> None:
         """Make every sample so far durable, and the .partial a valid PC2 of them (for inspection)."""
         if self._fh is not None:
-            self._fh.seek(_SAMPLE_COUNT_OFFSET)
-            self._fh.write(struct.pack("<i", self.sample_count))
+            offset, header = self._final_header()
+            self._fh.seek(offset)
+            self._fh.write(header)
             self._fh.seek(0, os.SEEK_END)
             self._fh.flush()
             os.fsync(self._fh.fileno())
 
-    def close(self) -> None:
-        if self._fh is None:
-            return
-        self._fh.seek(_SAMPLE_COUNT_OFFSET)
-        self._fh.write(struct.pack("<i", self.sample_count))
-        self._fh.flush()
-        os.fsync(self._fh.fileno())
-        self._fh.close()
-        self._fh = None
-        commit(self.partial, self.path)
-
-    def abandon(self) -> None:
-        """Stop without completing: the .partial stays on disk for a later resume."""
-        if self._fh is not None:
-            self._fh.flush()
-            self._fh.close()
-            self._fh = None
-
-    def __enter__(self):
-        return self
-
-    def __exit__(self, exc_type, *exc):
-        if exc_type is None:
-            self.close()
-        else:
-            self.abandon()
+    def _final_header(self) -> tuple[int, bytes]:
+        return _SAMPLE_COUNT_OFFSET, struct.pack("<i", self.sample_count)
 
 
 def read_npy(path, mmap: bool = True) -> np.ndarray:
@@ -202,39 +219,21 @@ def _npy_header(shape: tuple[int, ...]) -> bytes:
     return b"\x93NUMPY\x01\x00" + struct.pack("<H", body_len) + (text.ljust(body_len - 1) + "\n").encode("latin1")
 
 
-class NpyStreamWriter:
+class NpyStreamWriter(_StreamingCache):
     """Streams (V,3) float32 frames into a .npy whose shape is set at close (via `.partial` + rename)."""
 
     def __init__(self, path, point_count: int):
         self.path = Path(path)
         self.partial = partial_path(self.path)
         self.point_count = int(point_count)
-        self.frame_count = 0
+        self.sample_count = 0
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._fh = open(self.partial, "wb")
         self._fh.write(_npy_header((0, self.point_count, 3)))
 
-    def append(self, frames) -> None:
-        frames = np.asarray(frames)
-        if frames.ndim == 2:
-            frames = frames[None]
-        if frames.ndim != 3 or frames.shape[1:] != (self.point_count, 3):
-            raise PointCacheError(f"{self.path}: frames must be (T, {self.point_count}, 3), got {frames.shape}")
-        self._fh.write(np.ascontiguousarray(frames, dtype="<f4").tobytes())
-        self.frame_count += len(frames)
+    @property
+    def frame_count(self) -> int:
+        return self.sample_count
 
-    def close(self) -> None:
-        if self._fh is None:
-            return
-        self._fh.seek(0)
-        self._fh.write(_npy_header((self.frame_count, self.point_count, 3)))
-        self._fh.flush()
-        os.fsync(self._fh.fileno())
-        self._fh.close()
-        self._fh = None
-        commit(self.partial, self.path)
-
-    def abandon(self) -> None:
-        if self._fh is not None:
-            self._fh.close()
-            self._fh = None
+    def _final_header(self) -> tuple[int, bytes]:
+        return 0, _npy_header((self.sample_count, self.point_count, 3))
