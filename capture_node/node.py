@@ -133,6 +133,8 @@ class CaptureNode:
                 pusher = LosslessPusher(cfg.lossless, curve=cfg.curve)
                 self.endpoints["lossless"] = pusher.endpoint
             self.ready.set()  # sockets are up: a viewer sees heartbeats even while the camera is missing
+            if self.endpoints:  # at start, so an operator wiring up a solver or viewer sees where to connect
+                self.on_event("sockets: " + ", ".join(f"{name} {ep}" for name, ep in self.endpoints.items()))
             self._wait_for_source(source, live, preview)
             if source.ended or self.stop_event.is_set():
                 raise CaptureError(f"source {built.spec} never delivered a frame", counts)

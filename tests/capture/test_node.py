@@ -231,3 +231,16 @@ def test_an_existing_take_is_refused_before_capture_starts(tmp_path):
     with pytest.raises(CaptureError, match="never overwritten"):
         CaptureNode(CaptureConfig(source="/nonexistent.mkv", take=str(tmp_path / "T"), publish=None,
                                   preview=None)).run()
+
+
+def test_bound_endpoints_are_announced_before_the_first_frame(tmp_path):
+    video = write_video(tmp_path / "a.mkv", frames=3, size=SIZE)
+    events = []
+    node = CaptureNode(CaptureConfig(source=str(video), realtime=False, crop="0,0,64,48", out_hw=HW,
+                                     publish="tcp://127.0.0.1:*", preview=None), on_event=events.append)
+    node.run()
+    announced = [i for i, e in enumerate(events) if e.startswith("sockets: ")]
+    crop_line = next(i for i, e in enumerate(events) if e.startswith("crop "))
+    assert len(announced) == 1 and announced[0] < crop_line
+    port = node.endpoints["publish"].rsplit(":", 1)[1]
+    assert port != "*" and events[announced[0]] == f"sockets: publish tcp://127.0.0.1:{port}"
