@@ -4,7 +4,9 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
-APT_PACKAGES=(libegl1 libegl-mesa0 libgl1 libgl1-mesa-dri libzmq3-dev cppzmq-dev libmsgpack-cxx-dev cmake g++ make)
+# xvfb: an X display for the viewer window tests (glfw, pyglet on Mesa GLX) on machines without a screen.
+APT_PACKAGES=(libegl1 libegl-mesa0 libgl1 libgl1-mesa-dri libzmq3-dev cppzmq-dev libmsgpack-cxx-dev cmake g++ make
+              xvfb)
 missing=()
 for pkg in "${APT_PACKAGES[@]}"; do
     dpkg -s "$pkg" >/dev/null 2>&1 || missing+=("$pkg")

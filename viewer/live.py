@@ -91,7 +91,7 @@ class LiveView:
         self.last_picture: np.ndarray | None = None
         self._mesh_cache: tuple | None = None  # (what was drawn, picture, HUD lines)
         self.mesh_error = ""
-        self.window_picture: np.ndarray | None = None  # what a headless window showed last (tests)
+        self.window_picture: np.ndarray | None = None  # what a window showed last, when a frame or time limit ended it
 
     # --- camera controls (the window maps mouse and keys onto these) ---------------------------------
 

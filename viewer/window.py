@@ -104,7 +104,8 @@ def run_window(client: StreamClient, *, backend: str = "glfw", size: tuple[int, 
                toggles: ViewToggles | None = None, yaw_deg: float = 0.0, pitch_deg: float = 0.0,
                samples: int | None = None,
                max_frames: int | None = None, timeout_s: float | None = None) -> LiveView:
-    """Run until the window closes (or max_frames mesh frames were shown / timeout_s passed, for tests)."""
+    """Run until the window closes, or max_frames mesh frames were shown / timeout_s passed (then the last
+    picture as shown in the window is kept in live.window_picture)."""
     mesh_w, mesh_h = size
     # Room for a 4:3 preview at full height; other shapes are letterboxed by the blitter.
     window_w = mesh_w + (mesh_h * 4 // 3 + 2 if client.preview_endpoint else 0)
@@ -119,13 +120,14 @@ def run_window(client: StreamClient, *, backend: str = "glfw", size: tuple[int, 
         while not window.is_closing:
             picture = live.tick(timeout_ms=5)
             blitter.show(picture, window.fbo)
+            done = ((max_frames is not None and live.frames_shown >= max_frames)
+                    or (timeout_s is not None and time.monotonic() - started > timeout_s))
+            if done:  # read before the swap: a window's back buffer is undefined after it
+                live.window_picture = _read_fbo(window.fbo)
             window.swap_buffers()
-            if max_frames is not None and live.frames_shown >= max_frames:
-                break
-            if timeout_s is not None and time.monotonic() - started > timeout_s:
+            if done:
                 break
     finally:
-        live.window_picture = _read_fbo(window.fbo) if backend == "headless" else None
         window.destroy()
     return live
 

@@ -3,6 +3,7 @@
 import numpy as np
 
 import protocol
+from viewer.render import BACKGROUND_RGB
 
 ROWS, COLS = 40, 32
 HINGE_Y_CM = -1.0  # the jaw rotates about the x axis through (y=HINGE_Y_CM, z=0)
@@ -46,3 +47,9 @@ def describe_reply(rest, triangles, model_id="synthetic-jaw", encodings=("verts/
         header, model_id, protocol.topology_hash(len(rest), triangles), "cm", triangles.astype(np.uint32),
         rest.astype(np.float32), basis, mean, np.ones(len(rest), np.uint8), (0, 0, 300, 400), (300, 400),
         (60, 80), {"mouth": np.flatnonzero(rest[:, 1] < HINGE_Y_CM).astype(np.uint32)}, list(encodings), {})
+
+
+def mesh_pixels(picture: np.ndarray) -> np.ndarray:
+    """True where an RGB uint8 picture differs from the renderer's background."""
+    background = np.round(np.asarray(BACKGROUND_RGB) * 255).astype(int)
+    return np.abs(picture.astype(int) - background).max(axis=2) > 6

@@ -9,6 +9,7 @@ import numpy as np
 import zmq
 
 import protocol
+from tests.viewer.meshes import open_jaw
 
 
 class SolverDouble:
@@ -82,3 +83,27 @@ class SolverDouble:
         if self.curve is not None:
             self.curve.release(self.pub)
             self.curve.release(self.rep)
+
+
+class Publishing:
+    """Keeps a solver stand-in publishing a jaw motion from a thread while a command runs."""
+
+    def __init__(self, solver, rest, interval_s=0.01):
+        self.solver, self.rest, self.interval_s = solver, rest, interval_s
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def _run(self):
+        i = 0
+        while not self._stop.is_set():
+            self.solver.publish(open_jaw(self.rest, 10 + 10 * np.sin(i / 5)), confidence=1.7)
+            i += 1
+            time.sleep(self.interval_s)
+
+    def __enter__(self):
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc):
+        self._stop.set()
+        self._thread.join(timeout=2)

@@ -10,13 +10,12 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from tests.viewer.meshes import describe_reply, face_mesh, open_jaw
-from tests.viewer.solver_double import SolverDouble
+from tests.viewer.meshes import describe_reply, face_mesh, mesh_pixels, open_jaw
+from tests.viewer.solver_double import Publishing, SolverDouble
 from trainer.actordir.mesh import Mesh, write_obj
 from trainer.actordir.pointcache import write_npy, write_pc2
 from viewer.cli import main
 from viewer.client import StreamClient
-from viewer.render import BACKGROUND_RGB
 from viewer.window import run_window
 
 
@@ -25,39 +24,10 @@ def mesh():
     return face_mesh()
 
 
-class Publishing:
-    """Keeps a solver stand-in publishing a jaw motion from a thread while a command runs."""
-
-    def __init__(self, solver, rest, interval_s=0.01):
-        self.solver, self.rest, self.interval_s = solver, rest, interval_s
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, daemon=True)
-
-    def _run(self):
-        i = 0
-        while not self._stop.is_set():
-            self.solver.publish(open_jaw(self.rest, 10 + 10 * np.sin(i / 5)), confidence=1.7)
-            i += 1
-            time.sleep(self.interval_s)
-
-    def __enter__(self):
-        self._thread.start()
-        return self
-
-    def __exit__(self, *exc):
-        self._stop.set()
-        self._thread.join(timeout=2)
-
-
 def read_rgb(path):
     picture = cv2.imread(str(path), cv2.IMREAD_COLOR)
     assert picture is not None, f"{path} is not a readable picture"
     return picture[:, :, ::-1]
-
-
-def mesh_pixels(picture):
-    background = np.round(np.asarray(BACKGROUND_RGB) * 255).astype(int)
-    return np.abs(picture.astype(int) - background).max(axis=2) > 6
 
 
 def test_screenshot_of_the_live_stream_with_reference_heat_map(tmp_path, mesh):
