@@ -186,14 +186,15 @@ def run_chain(opts: DemoOptions, actor_dir: Path, run_dir: Path) -> dict:
     # Offline, as on the farm: every frame of the take, in order, then a review strip against the truth.
     batch = live / "batch"
     _run("batch-solve the take", [_tool("solver-node"), "batch", "--model", str(model), str(take), "--out", str(batch),
-                                  "--no-progress"], live)
+                                  "--formats", "pc2,npy,usd", "--no-progress"], live)
     strip = live / "strip.png"
     _run("review strip", [_tool("viewer"), "strip", str(batch / "take.pc2"), "--mesh", str(recording / "mesh.obj"),
                           "--reference", str(shot.vertices_path), "--out", str(strip), "--frames", "6",
                           "--views", "0,60"], live)
     summary = summarize(actor, shot, take, json.loads(index.read_text()), solver_stats, screenshot, run_dir, live)
     summary["batch_rmse_mm"] = round(stream_rmse_mm(actor, shot, batch / "take.pc2", np.arange(shot.frame_count)), 3)
-    summary["paths"].update({"batch_cache": str(batch / "take.pc2"), "review_strip": str(strip)})
+    summary["paths"].update({"batch_cache": str(batch / "take.pc2"), "batch_usd": str(batch / "take.usdc"),
+                             "review_strip": str(strip)})
     (live / "summary.json").write_text(json.dumps(summary, indent=2, default=str))
     return summary
 

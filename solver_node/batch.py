@@ -5,7 +5,7 @@ the card's crop, or capture_node.take.TakeReader frames) into batches while the 
 one; results stream into `<out>/<name>.pc2.partial` (trainer.actordir.PC2Writer), which doubles as the
 resume journal: a rerun after a crash or kill continues after the last complete sample. When the input
 is exhausted the frame count is checked against the source, the PC2 is renamed into place and the
-.npy / OBJ sequence are written from it (each via a temporary name). Must never leave a final-named
+.npy / OBJ sequence / USD are written from it (each via a temporary name). Must never leave a final-named
 file that is incomplete, nor write a cache whose frame count differs from its input's.
 """
 
@@ -23,7 +23,7 @@ from solver_node.model import SolverModel
 
 log = logging.getLogger("solver_node.batch")
 
-FORMATS = ("pc2", "npy", "obj")
+FORMATS = ("pc2", "npy", "obj", "usd")
 FLUSH_INTERVAL_S = 2.0  # how much solved work a kill can cost at most
 PREFETCH_BATCHES = 3
 NPY_COPY_FRAMES = 1024  # frames per chunk when the .npy is written from the finished PC2
@@ -81,6 +81,7 @@ class _Input:
                                  f"the model takes {self.hw[0]}x{self.hw[1]} and the take has no raw frames to "
                                  f"preprocess again")
             self.frame_count = self._take.frame_count
+            self.fps = self._take.fps
             self.crop = tuple(crop) if crop else tuple(self._take.crop)
         else:
             from capture_node.media import MediaError, open_frames
@@ -90,6 +91,7 @@ class _Input:
             except MediaError as error:
                 raise BatchError(str(error)) from None
             self.frame_count = self._source.frame_count
+            self.fps = self._source.fps
             self.crop = tuple(crop) if crop else tuple(model.card.crop)
             size = tuple(self._source.size)
             if crop is None and size != tuple(model.card.source_size):
@@ -170,6 +172,15 @@ def solve_inputs(model: SolverModel, inputs: list[Path], out_dir: Path, *, batch
     duplicates = sorted({n for n in names if names.count(n) > 1})
     if duplicates:
         raise BatchError(f"inputs {duplicates} would write the same output names; give them distinct names")
+    if "usd" in formats:  # before any solving: a night's batch must not fail at its first write
+        from trainer.actordir.pointcache import PointCacheError
+        from trainer.actordir.usd import require_usd
+
+        try:
+            for source in sources:
+                require_usd(source.frame_count, model.card.vertex_count, str(source.path))
+        except PointCacheError as error:
+            raise BatchError(str(error)) from None
     if batch_size <= 0:
         gpu = model.provider != "CPUExecutionProvider"
         batch_size = model.choose_batch_size(GPU_BATCH_CANDIDATES if gpu else CPU_BATCH_CANDIDATES)
@@ -251,7 +262,7 @@ def _solve_one(model, source: _Input, out_dir: Path, batch_size: int, formats: l
     written = read_pc2_header(pc2_path)["sample_count"]
     if written != source.frame_count:
         raise BatchError(f"{pc2_path}: {written} samples after closing, expected {source.frame_count}")
-    _write_derived(model, pc2_path, out_dir, source.name, formats)
+    _write_derived(model, pc2_path, out_dir, source.name, formats, source.fps)
     if "pc2" not in formats:
         pc2_path.unlink()
     log.info("%s: %d frames -> %s", source.path, source.frame_count, ", ".join(map(str, outputs)))
@@ -271,18 +282,24 @@ def _complete(path: Path, frame_count: int) -> bool:
             return read_pc2_header(path)["sample_count"] == frame_count
         if path.suffix == ".npy":
             return read_npy(path).shape[0] == frame_count
+        if path.suffix == ".usdc":
+            from trainer.actordir.usd import usd_sample_count
+
+            return usd_sample_count(path) == frame_count
         return len(obj_sequence_paths(path)) == frame_count
     except (PointCacheError, OSError):
         return False
 
 
 def _output_paths(out_dir: Path, name: str, formats: list[str]) -> list[Path]:
-    paths = {"pc2": out_dir / f"{name}.pc2", "npy": out_dir / f"{name}.npy", "obj": out_dir / f"{name}_obj"}
+    paths = {"pc2": out_dir / f"{name}.pc2", "npy": out_dir / f"{name}.npy", "obj": out_dir / f"{name}_obj",
+             "usd": out_dir / f"{name}.usdc"}
     return [paths[f] for f in formats]
 
 
-def _write_derived(model, pc2_path: Path, out_dir: Path, name: str, formats: list[str]) -> None:
-    """The .npy and OBJ sequence, from the finished PC2 (memory-mapped, chunked: never the whole shot in RAM)."""
+def _write_derived(model, pc2_path: Path, out_dir: Path, name: str, formats: list[str], fps: float) -> None:
+    """The .npy, OBJ sequence and USD, from the finished PC2 (memory-mapped, chunked: never the whole shot
+    in RAM, except inside USD's own writer, whose size require_usd bounded)."""
     from trainer.actordir.mesh import Mesh, write_obj_sequence
     from trainer.actordir.pointcache import NpyStreamWriter, read_pc2
 
@@ -296,10 +313,15 @@ def _write_derived(model, pc2_path: Path, out_dir: Path, name: str, formats: lis
         except BaseException:
             writer.abandon()
             raise
+    card = model.card
+    mesh = Mesh(card.rest, card.triangles.astype(np.int32), card.mask.astype(bool), dict(card.regions))
     if "obj" in formats:
-        card = model.card
-        mesh = Mesh(card.rest, card.triangles.astype(np.int32), card.mask.astype(bool), dict(card.regions))
         write_obj_sequence(out_dir / f"{name}_obj", vertices, mesh, overwrite=True)
+    if "usd" in formats:
+        from trainer.actordir.usd import write_usd
+
+        write_usd(out_dir / f"{name}.usdc", vertices, mesh, fps,
+                  metadata={"model_id": card.model_id, "topology_hash": card.topology_hash, "actor": card.actor})
 
 
 def _drain(q: queue.Queue) -> None:

@@ -156,7 +156,8 @@ def online(model_path, int8_path, precision, provider, threads, spin, expect_top
 @click.option("--out", "out_dir", required=True, type=click.Path(file_okay=False), help="Output folder.")
 @click.option("--batch", "batch_size", type=click.IntRange(0, 4096), default=0,
               help="Frames per inference run; 0 = measure a few sizes and take the fastest.")
-@click.option("--formats", default="pc2,npy", help="Comma-separated outputs: pc2, npy, obj (OBJ sequence).")
+@click.option("--formats", default="pc2,npy",
+              help="Comma-separated outputs: pc2, npy, obj (OBJ sequence), usd (.usdc mesh cache; usd-core).")
 @click.option("--restart", is_flag=True, help="Ignore partial results of an interrupted run and start over.")
 @click.option("--crop", default=None, metavar="X,Y,W,H",
               help="Crop rectangle in source pixels for footage not shot at the card's source size "

@@ -37,6 +37,10 @@ def test_demo_runs_the_whole_chain_and_a_second_run_reuses_the_cache(tmp_path):
     assert picture.ndim == 3 and picture.std() > 5  # a rendered face and HUD, not a blank frame
     # Offline path: every frame of the take solved in batch, and a review strip rendered from it.
     assert np.isfinite(summary["batch_rmse_mm"]) and summary["batch_rmse_mm"] > 0
+    from trainer.actordir.pointcache import read_pc2
+    from trainer.actordir.usd import read_usd
+
+    np.testing.assert_array_equal(read_usd(summary["paths"]["batch_usd"])[0], read_pc2(summary["paths"]["batch_cache"]))
     strip = np.asarray(Image.open(summary["paths"]["review_strip"]))
     assert strip.shape[1] > strip.shape[0] and strip.std() > 5
     for plot in ("convergence.png", "per_frame_rmse.png", "worst_frames.png"):

@@ -21,6 +21,7 @@ from solver_node.online import OnlineConfig, OnlineSolver
 from tests.solver.helpers import bound_socket, face_like_frames, make_frame, receive, subscriber
 from trainer.actordir.mesh import read_obj_sequence
 from trainer.actordir.pointcache import read_npy, read_pc2, read_pc2_header
+from trainer.actordir.usd import read_usd
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -164,7 +165,23 @@ def test_batch_solves_a_recorded_take(model, tmp_path):
     for seq, (image, raw) in enumerate(zip(images, source, strict=True)):
         writer.write(make_frame(seq, image), raw=raw)
     writer.close()
-    result = solve_inputs(model, [take_dir], tmp_path / "out", batch_size=4, formats=["npy"], progress=False)
+    result = solve_inputs(model, [take_dir], tmp_path / "out", batch_size=4, formats=["npy", "usd"],
+                          progress=False)
     assert result[0].frames == 30
     assert not (tmp_path / "out" / "T001.pc2").exists()  # pc2 not asked for: only the journal, then removed
-    np.testing.assert_allclose(read_npy(tmp_path / "out" / "T001.npy"), model.solve(images)[0], atol=1e-5)
+    npy = read_npy(tmp_path / "out" / "T001.npy")
+    np.testing.assert_allclose(npy, model.solve(images)[0], atol=1e-5)
+    usd_points, usd_fps = read_usd(tmp_path / "out" / "T001.usdc")  # at the take's rate, equal to the .npy
+    assert usd_fps == 30.0
+    np.testing.assert_array_equal(usd_points, npy)
+    assert solve_inputs(model, [take_dir], tmp_path / "out", formats=["npy", "usd"], progress=False)[0].skipped
+
+
+def test_usd_output_too_large_for_memory_is_refused_before_solving(model, tmp_path, monkeypatch):
+    import trainer.actordir.usd as usd
+
+    video = write_video(tmp_path / "long.mp4", face_like_frames(12, model.card.source_size))
+    monkeypatch.setattr(usd, "MAX_IN_MEMORY_BYTES", 11 * model.card.vertex_count * 12)
+    with pytest.raises(BatchError, match=r"long.mp4: a USD cache of 12 frames .* use pc2 or npy"):
+        solve_inputs(model, [video], tmp_path / "out", batch_size=4, formats=["pc2", "usd"], progress=False)
+    assert not (tmp_path / "out").exists() or not any((tmp_path / "out").iterdir())

@@ -5,14 +5,16 @@ import os
 import select
 import shutil
 import subprocess
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
 
 from tests.viewer.meshes import describe_reply, face_mesh, mesh_pixels
 from tests.viewer.solver_double import Publishing, SolverDouble
-from viewer.client import StreamClient
-from viewer.window import run_window
+
+REPO = Path(__file__).resolve().parents[2]
 
 
 @pytest.fixture
@@ -38,19 +40,22 @@ def x_display(monkeypatch):
 
 
 @pytest.mark.parametrize("backend", ["glfw", "pyglet"])
-def test_a_real_window_shows_the_live_mesh(x_display, backend):
+def test_a_real_window_shows_the_live_mesh(x_display, backend, tmp_path):
     rest, triangles = face_mesh()
     solver = SolverDouble(describe_reply(rest, triangles))
-    client = StreamClient(solver.pub_endpoint, solver.control_endpoint)
+    out = tmp_path / "window.npz"
     try:
         with Publishing(solver, rest):
-            live = run_window(client, backend=backend, size=(200, 150), max_frames=8, timeout_s=15)
+            child = subprocess.run([sys.executable, "-m", "tests.viewer.window_child", backend, solver.pub_endpoint,
+                                    solver.control_endpoint, str(out)], cwd=REPO, capture_output=True, text=True,
+                                   timeout=60)
     finally:
-        client.close()
         solver.close()
-    assert live.frames_shown >= 8, f"{backend} window on {x_display}: {live.frames_shown} frames shown"
-    shown = live.window_picture
-    assert shown is not None and shown.shape == (150, 200, 3)
+    assert child.returncode == 0, f"{backend} window on {x_display}: {child.stderr[-3000:]}"
+    result = np.load(out, allow_pickle=False)
+    assert result["frames_shown"] >= 8
+    shown = result["shown"]
+    assert shown.shape == (150, 200, 3)
     # What reached the window's framebuffer is LiveView's picture of the mesh, not a blank or stale one.
-    assert np.abs(shown.astype(int) - live.last_picture.astype(int)).mean() < 8
+    assert np.abs(shown.astype(int) - result["rendered"].astype(int)).mean() < 8
     assert mesh_pixels(shown).mean() > 0.1

@@ -1,0 +1,138 @@
+"""USD point caches: the solved face as one UsdGeomMesh with time-sampled points, which Unreal, Houdini,
+Maya, Blender and Omniverse import as an animated geometry cache (needs usd-core, the `usd` extra).
+
+Layout: default prim `/Face` (a Mesh: triangles, rest points as the default value, one `points` and
+`extent` sample per frame at time codes start_frame + i), stage timeCodesPerSecond = the footage's fps,
+metersPerUnit 0.01 (positions stay in cm, as everywhere in facecap), upAxis Y, and the model id and
+topology hash in the layer's customLayerData. The file is written as `<stem>.partial.usdc` (USD picks the
+format from the extension, so the usual `.partial` suffix cannot be used) and renamed when complete; must
+never leave a final-named file that is incomplete.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+from pathlib import Path
+
+import numpy as np
+
+from trainer.actordir.atomic import commit
+from trainer.actordir.mesh import Mesh
+from trainer.actordir.pointcache import PointCacheError
+
+PRIM_PATH = "/Face"
+METERS_PER_UNIT = 0.01  # facecap positions are centimetres
+# USD's crate writer keeps every sample of a layer in memory until it is saved: above this, refuse and
+# point at the streaming formats instead of swapping a farm node to death on an hours-long input.
+MAX_IN_MEMORY_BYTES = 4 << 30
+
+
+class UsdUnavailable(PointCacheError):
+    """usd-core is not installed."""
+
+
+def _pxr():
+    try:
+        from pxr import Sdf, Usd, UsdGeom, Vt
+    except ImportError:
+        raise UsdUnavailable("USD output needs usd-core: pip install 'facecap[usd]' (or choose pc2, npy, obj)") \
+            from None
+    return Sdf, Usd, UsdGeom, Vt
+
+
+def require_usd(frame_count: int, vertex_count: int, what: str) -> None:
+    """Fail before any work is done when a USD cache of this size cannot be written here."""
+    _pxr()
+    needed = frame_count * vertex_count * 12
+    if needed > MAX_IN_MEMORY_BYTES:
+        raise PointCacheError(f"{what}: a USD cache of {frame_count} frames x {vertex_count} vertices needs "
+                              f"{needed / 2**30:.1f} GiB of memory while it is written (limit "
+                              f"{MAX_IN_MEMORY_BYTES / 2**30:.0f} GiB); use pc2 or npy, or split the footage")
+
+
+def usd_partial_path(path) -> Path:
+    path = Path(path)
+    return path.with_name(f"{path.stem}.partial{path.suffix}")
+
+
+def write_usd(path, vertices, mesh: Mesh, fps: float, start_frame: int = 0,
+              metadata: dict[str, str] | None = None) -> None:
+    """Write (T, V, 3) cm positions (an array or memory map, read a frame at a time) as a USD mesh cache."""
+    Sdf, Usd, UsdGeom, Vt = _pxr()
+    path = Path(path)
+    if path.suffix not in (".usd", ".usdc", ".usda"):
+        raise PointCacheError(f"{path}: a USD cache must be named .usd, .usdc or .usda")
+    frame_count, vertex_count = len(vertices), len(mesh.vertices)
+    if np.shape(vertices)[1:] != (vertex_count, 3):
+        raise PointCacheError(f"{path}: vertices must be (T, {vertex_count}, 3) for this mesh, got "
+                              f"{np.shape(vertices)}")
+    if not fps > 0:
+        raise PointCacheError(f"{path}: fps must be > 0, got {fps}")
+    require_usd(frame_count, vertex_count, str(path))
+    tmp = usd_partial_path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with contextlib.suppress(FileNotFoundError):
+        tmp.unlink()  # left by a crash: nothing in it can be trusted
+    stage = Usd.Stage.CreateNew(str(tmp))
+    try:
+        UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.y)
+        UsdGeom.SetStageMetersPerUnit(stage, METERS_PER_UNIT)
+        stage.SetTimeCodesPerSecond(float(fps))
+        stage.SetFramesPerSecond(float(fps))
+        stage.SetStartTimeCode(start_frame)
+        stage.SetEndTimeCode(start_frame + max(frame_count - 1, 0))
+        face = UsdGeom.Mesh.Define(stage, PRIM_PATH)
+        stage.SetDefaultPrim(face.GetPrim())
+        triangles = np.asarray(mesh.triangles, np.int32)
+        face.CreateFaceVertexCountsAttr(Vt.IntArray.FromNumpy(np.full(len(triangles), 3, np.int32)))
+        face.CreateFaceVertexIndicesAttr(Vt.IntArray.FromNumpy(np.ascontiguousarray(triangles.ravel())))
+        face.CreateSubdivisionSchemeAttr(UsdGeom.Tokens.none)  # a tracked cage, not a subdivision surface
+        rest = np.ascontiguousarray(mesh.vertices, np.float32)
+        points = face.CreatePointsAttr(Vt.Vec3fArray.FromNumpy(rest))
+        extent = face.CreateExtentAttr(Vt.Vec3fArray.FromNumpy(np.stack([rest.min(0), rest.max(0)])))
+        for i in range(frame_count):
+            frame = np.ascontiguousarray(vertices[i], np.float32)
+            if not np.isfinite(frame).all():
+                raise PointCacheError(f"{path}: frame {i} has non-finite positions")
+            time = Usd.TimeCode(start_frame + i)
+            points.Set(Vt.Vec3fArray.FromNumpy(frame), time)
+            extent.Set(Vt.Vec3fArray.FromNumpy(np.stack([frame.min(0), frame.max(0)])), time)
+        layer = stage.GetRootLayer()
+        layer.customLayerData = {"facecap": {str(k): str(v) for k, v in (metadata or {}).items()}}
+        if not layer.Save():
+            raise PointCacheError(f"{tmp}: USD could not save the layer")
+        del stage, layer
+        with open(tmp, "rb") as written:  # USD does not fsync; the rename must not outlive the data
+            os.fsync(written.fileno())
+        commit(tmp, path)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            tmp.unlink()
+        raise
+
+
+def read_usd(path) -> tuple[np.ndarray, float]:
+    """(points (T, V, 3) float32 cm in time order, time codes per second) of a cache write_usd made."""
+    stage, points_attr = _open_points(path)
+    times = points_attr.GetTimeSamples()
+    if not times:
+        return np.zeros((0, len(points_attr.Get() or []), 3), np.float32), float(stage.GetTimeCodesPerSecond())
+    return np.stack([np.asarray(points_attr.Get(t), np.float32) for t in times]), float(stage.GetTimeCodesPerSecond())
+
+
+def usd_sample_count(path) -> int:
+    """How many frames a USD cache holds (its points' time samples), without reading them."""
+    stage, points_attr = _open_points(path)  # the stage must outlive the attribute
+    return points_attr.GetNumTimeSamples()
+
+
+def _open_points(path):
+    _, Usd, UsdGeom, _ = _pxr()
+    stage = Usd.Stage.Open(str(path))
+    if stage is None:
+        raise PointCacheError(f"{path}: not a readable USD file")
+    face = UsdGeom.Mesh(stage.GetPrimAtPath(PRIM_PATH))
+    if not face:
+        raise PointCacheError(f"{path}: no mesh at {PRIM_PATH}")
+    return stage, face.GetPointsAttr()
