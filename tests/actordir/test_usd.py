@@ -53,3 +53,12 @@ def test_a_failed_usd_write_leaves_no_file_that_looks_complete(tmp_path):
         write_usd(path, vertices[:, :50], mesh, fps=30)
     with pytest.raises(PointCacheError, match="named .usd, .usdc or .usda"):
         write_usd(tmp_path / "take.pc2", vertices, mesh, fps=30)
+
+
+def test_a_damaged_usd_file_is_a_clear_error(tmp_path):
+    mesh = tiny_template()
+    path = tmp_path / "take.usdc"
+    write_usd(path, _motion(mesh), mesh, fps=30)
+    path.write_bytes(path.read_bytes()[:200])  # cut short, as by a full disk outside facecap
+    with pytest.raises(PointCacheError, match="take.usdc: not a readable USD file"):
+        usd_sample_count(path)

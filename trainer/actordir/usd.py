@@ -129,7 +129,10 @@ def usd_sample_count(path) -> int:
 
 def _open_points(path):
     _, Usd, UsdGeom, _ = _pxr()
-    stage = Usd.Stage.Open(str(path))
+    try:
+        stage = Usd.Stage.Open(str(path))
+    except RuntimeError as error:  # pxr.Tf.ErrorException: a truncated or foreign file
+        raise PointCacheError(f"{path}: not a readable USD file ({str(error).strip().splitlines()[-1]})") from None
     if stage is None:
         raise PointCacheError(f"{path}: not a readable USD file")
     face = UsdGeom.Mesh(stage.GetPrimAtPath(PRIM_PATH))
