@@ -34,11 +34,11 @@ class UsdUnavailable(PointCacheError):
 
 def _pxr():
     try:
-        from pxr import Sdf, Usd, UsdGeom, Vt
+        from pxr import Usd, UsdGeom, Vt
     except ImportError:
         raise UsdUnavailable("USD output needs usd-core: pip install 'facecap[usd]' (or choose pc2, npy, obj)") \
             from None
-    return Sdf, Usd, UsdGeom, Vt
+    return Usd, UsdGeom, Vt
 
 
 def require_usd(frame_count: int, vertex_count: int, what: str) -> None:
@@ -59,7 +59,7 @@ def usd_partial_path(path) -> Path:
 def write_usd(path, vertices, mesh: Mesh, fps: float, start_frame: int = 0,
               metadata: dict[str, str] | None = None) -> None:
     """Write (T, V, 3) cm positions (an array or memory map, read a frame at a time) as a USD mesh cache."""
-    Sdf, Usd, UsdGeom, Vt = _pxr()
+    Usd, UsdGeom, Vt = _pxr()
     path = Path(path)
     if path.suffix not in (".usd", ".usdc", ".usda"):
         raise PointCacheError(f"{path}: a USD cache must be named .usd, .usdc or .usda")
@@ -115,10 +115,9 @@ def write_usd(path, vertices, mesh: Mesh, fps: float, start_frame: int = 0,
 def read_usd(path) -> tuple[np.ndarray, float]:
     """(points (T, V, 3) float32 cm in time order, time codes per second) of a cache write_usd made."""
     stage, points_attr = _open_points(path)
-    times = points_attr.GetTimeSamples()
-    if not times:
-        return np.zeros((0, len(points_attr.Get() or []), 3), np.float32), float(stage.GetTimeCodesPerSecond())
-    return np.stack([np.asarray(points_attr.Get(t), np.float32) for t in times]), float(stage.GetTimeCodesPerSecond())
+    samples = [np.asarray(points_attr.Get(t), np.float32) for t in points_attr.GetTimeSamples()]
+    points = np.stack(samples) if samples else np.zeros((0, len(points_attr.Get() or []), 3), np.float32)
+    return points, float(stage.GetTimeCodesPerSecond())
 
 
 def usd_sample_count(path) -> int:
@@ -128,7 +127,7 @@ def usd_sample_count(path) -> int:
 
 
 def _open_points(path):
-    _, Usd, UsdGeom, _ = _pxr()
+    Usd, UsdGeom, _ = _pxr()
     try:
         stage = Usd.Stage.Open(str(path))
     except RuntimeError as error:  # pxr.Tf.ErrorException: a truncated or foreign file
