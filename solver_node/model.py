@@ -1,144 +1,51 @@
-"""Load and check a model.onnx, pick an execution provider, tune the session, and solve images.
+"""Load and check a model.onnx, run it on a backend (solver_node.backends), and solve images.
 
-The one place the solver touches onnxruntime: online and batch mode both solve through `SolverModel`.
+Online and batch mode both solve through `SolverModel`; the inference library behind it is a backend.
 It must never import torch (the node runs on machines without it) and never alter the model file.
 """
 
 import logging
-import os
 import time
-from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-import onnxruntime as ort
 
-from common.errors import FacecapError
-from formats.model_file import card_from_session, read_card
+from formats.model_file import card_from_metadata, read_card
 from protocol import topology_hash
 from protocol.model_card import PREFIX, ModelCard, ModelCardError
+from solver_node.backends import LoadOptions, TensorInfo, open_backend
+from solver_node.backends.base import INPUT_NAME, OUTPUT_COEFFS, OUTPUT_VERTICES, ModelError
+from solver_node.backends.ort import (
+    PROVIDER_NAMES,
+    PROVIDER_ORDER,
+    OrtBackend,
+    SessionTuning,
+    physical_core_count,
+    provider_entries,
+    resolve_providers,
+)
 
 log = logging.getLogger("solver_node.model")
 
-INPUT_NAME = "image"
-OUTPUT_VERTICES = "vertices"
-OUTPUT_COEFFS = "coeffs"
-# Preference order for provider="auto": fastest available first.
-PROVIDER_ORDER = ("tensorrt", "cuda", "cpu")
-PROVIDER_NAMES = {
-    "tensorrt": "TensorrtExecutionProvider",
-    "cuda": "CUDAExecutionProvider",
-    "cpu": "CPUExecutionProvider",
-}
-
-
-class ModelError(FacecapError, ValueError):
-    """The model file cannot be used; the message names the file, the key or tensor, and what was expected."""
-
-
-def physical_core_count() -> int:
-    """Cores (not hyper-threads) this process may run on: intra-op threads beyond this only contend."""
-    allowed = os.sched_getaffinity(0) if hasattr(os, "sched_getaffinity") else set(range(os.cpu_count() or 1))
-    cores = set()
-    for cpu in allowed:
-        base = Path(f"/sys/devices/system/cpu/cpu{cpu}/topology")
-        try:
-            cores.add(
-                (base.joinpath("physical_package_id").read_text().strip(), base.joinpath("core_id").read_text().strip())
-            )
-        except OSError:
-            cores.add(("?", str(cpu)))
-    return max(1, len(cores))
-
-
-def resolve_providers(provider: str) -> list[str]:
-    """onnxruntime provider names for "auto" | "tensorrt" | "cuda" | "cpu"; CPU is always the last fallback."""
-    available = ort.get_available_providers()
-    if provider == "auto":
-        chosen = [PROVIDER_NAMES[p] for p in PROVIDER_ORDER if PROVIDER_NAMES[p] in available]
-    elif provider in PROVIDER_NAMES:
-        if PROVIDER_NAMES[provider] not in available:
-            raise ModelError(
-                f"execution provider {provider!r} ({PROVIDER_NAMES[provider]}) is not available in "
-                f"this onnxruntime build; available: {available}"
-            )
-        chosen = [PROVIDER_NAMES[provider]]
-    else:
-        raise ModelError(f"unknown execution provider {provider!r}; choose auto, {', '.join(PROVIDER_ORDER)}")
-    if PROVIDER_NAMES["cpu"] not in chosen:
-        chosen.append(PROVIDER_NAMES["cpu"])
-    return chosen
-
-
-def provider_entries(providers: list[str], model_path: Path, max_batch: int = 256) -> list:
-    """Providers with their options. TensorRT builds an engine per input-shape profile, which takes minutes:
-    it is cached beside the model (keyed by the model file) and covers batch 1..max_batch in one profile,
-    with fp16 on (the network's outputs are cm-scale vertex positions; fp16 keeps them well under 0.1 mm)."""
-    entries = []
-    for name in providers:
-        if name == PROVIDER_NAMES["tensorrt"]:
-            meta = ort.InferenceSession(str(model_path), providers=["CPUExecutionProvider"]).get_inputs()[0].shape
-            h, w = meta[2], meta[3]
-            cache = model_path.with_name(model_path.name + ".trt-cache")
-            entries.append(
-                (
-                    name,
-                    {
-                        "trt_fp16_enable": True,
-                        "trt_engine_cache_enable": True,
-                        "trt_engine_cache_path": str(cache),
-                        "trt_timing_cache_enable": True,
-                        "trt_profile_min_shapes": f"{INPUT_NAME}:1x1x{h}x{w}",
-                        "trt_profile_opt_shapes": f"{INPUT_NAME}:1x1x{h}x{w}",
-                        "trt_profile_max_shapes": f"{INPUT_NAME}:{max_batch}x1x{h}x{w}",
-                    },
-                )
-            )
-        elif name == PROVIDER_NAMES["cuda"]:
-            # Exhaustive cuDNN search once per shape beats the heuristic for a fixed conv stack.
-            entries.append((name, {"cudnn_conv_algo_search": "EXHAUSTIVE", "do_copy_in_default_stream": True}))
-        else:
-            entries.append(name)
-    return entries
-
-
-@dataclass
-class SessionTuning:
-    """CPU session settings. Defaults are what measured fastest on the project's machines."""
-
-    intra_op_threads: int = 0  # 0 = physical core count
-    # Spinning workers save a wake-up per parallel section, but only where cores sit idle: with anything else
-    # runnable (the node's own socket threads, a capture node, other jobs) a spinning worker burns the CPU
-    # the other thread needed, and a parallel section waits for a descheduled spinner. Measured on the
-    # project's 2-core machine under load: 2-5x lower throughput and 2x the CPU per frame with spinning.
-    spin: bool = False
-    arena: bool = True
-    optimization: str = "all"  # "all" | "extended" | "basic" | "none"
-
-    def session_options(self) -> ort.SessionOptions:
-        levels = {
-            "all": ort.GraphOptimizationLevel.ORT_ENABLE_ALL,
-            "extended": ort.GraphOptimizationLevel.ORT_ENABLE_EXTENDED,
-            "basic": ort.GraphOptimizationLevel.ORT_ENABLE_BASIC,
-            "none": ort.GraphOptimizationLevel.ORT_DISABLE_ALL,
-        }
-        if self.optimization not in levels:
-            raise ModelError(f"unknown graph optimisation level {self.optimization!r}; choose {sorted(levels)}")
-        options = ort.SessionOptions()
-        options.intra_op_num_threads = self.intra_op_threads or physical_core_count()
-        # One network per run and no parallel branches: a second inter-op pool would only steal cores.
-        options.inter_op_num_threads = 1
-        options.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
-        options.graph_optimization_level = levels[self.optimization]
-        options.enable_cpu_mem_arena = self.arena
-        options.enable_mem_pattern = True
-        options.add_session_config_entry("session.intra_op.allow_spinning", "1" if self.spin else "0")
-        options.log_severity_level = 3
-        return options
+# The backends own the session; these names stay importable from here for the code and tests that use them.
+__all__ = [
+    "INPUT_NAME",
+    "OUTPUT_COEFFS",
+    "OUTPUT_VERTICES",
+    "PROVIDER_NAMES",
+    "PROVIDER_ORDER",
+    "ModelError",
+    "SessionTuning",
+    "SolverModel",
+    "physical_core_count",
+    "provider_entries",
+    "resolve_providers",
+]
 
 
 class SolverModel:
-    """A checked model.onnx and its onnxruntime session.
+    """A checked model.onnx and the backend that runs it (provider "cpu"/"cuda"/"tensorrt"/"auto": onnxruntime,
+    "openvino": OpenVINO; precision None = what the file is, fp32 or int8 with int8_path).
 
     `solve(images)` takes (N, H, W) or (N, 1, H, W) uint8 images already preprocessed to card.input_hw and
     returns (vertices (N, V, 3) f32 cm, coeffs (N, K) f32).
@@ -153,25 +60,20 @@ class SolverModel:
         expected_vertex_count: int | None = None,
         tuning: SessionTuning | None = None,
         int8_path=None,
+        precision: str | None = None,
     ):
         self.path = Path(path)
         run_path = self.path if int8_path is None else Path(int8_path)
         self.tuning = tuning or SessionTuning()
-        self.providers = resolve_providers(provider)
         if not run_path.is_file():
             raise ModelError(f"{run_path}: no such model file")
+        if precision is None:
+            precision = "fp32" if int8_path is None else "int8"
+        options = LoadOptions(threads=self.tuning.intra_op_threads, spin=self.tuning.spin)
+        self.backend = open_backend(provider, precision, run_path, options, tuning=self.tuning)
         try:
-            self.session = ort.InferenceSession(
-                str(run_path),
-                sess_options=self.tuning.session_options(),
-                providers=provider_entries(self.providers, run_path),
-            )
-        except Exception as error:  # onnxruntime raises its own exception types for bad files
-            raise ModelError(
-                f"{run_path}: onnxruntime cannot load the model ({type(error).__name__}: {error})"
-            ) from None
-        try:
-            run_card = card_from_session(self.session, run_path)
+            meta = self.backend.metadata() if isinstance(self.backend, OrtBackend) else None
+            run_card = read_card(run_path) if meta is None else card_from_metadata(meta, run_path)
             self.card = run_card if int8_path is None else read_card(self.path)
         except ModelCardError as error:  # the file's own message: what is missing or wrong, and where
             raise ModelError(str(error)) from None
@@ -191,16 +93,16 @@ class SolverModel:
                 )
         self.run_path = run_path
         self.quantization = run_card.quantization
-        self.provider = self.session.get_providers()[0]
-        check_graph(self.session, self.card, run_path)
+        self.provider = self.backend.provider
+        self.precision = self.backend.precision
+        check_graph(*self.backend.signature(), self.card, run_path)
         self.input_hw = tuple(self.card.input_hw)
         self.coeff_count = int(self.card.basis.shape[0])
         self.warmed_batches: set[int] = set()
 
     def solve(self, images: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         batch = self._as_input(images)
-        vertices, coeffs = self.session.run([OUTPUT_VERTICES, OUTPUT_COEFFS], {INPUT_NAME: batch})
-        return vertices, coeffs
+        return self.backend.run(batch)
 
     def _as_input(self, images: np.ndarray) -> np.ndarray:
         images = np.asarray(images)
@@ -250,8 +152,9 @@ class SolverModel:
 
     def describe(self) -> str:
         return (
-            f"{self.run_path.name} ({self.quantization}) on {self.provider}, input {self.input_hw[0]}x"
-            f"{self.input_hw[1]}, {self.card.vertex_count} vertices, topology {self.card.topology_hash}"
+            f"{self.run_path.name} ({self.quantization}, {self.backend.label()}) on {self.provider}, "
+            f"input {self.input_hw[0]}x{self.input_hw[1]}, {self.card.vertex_count} vertices, "
+            f"topology {self.card.topology_hash}"
         )
 
 
@@ -263,9 +166,9 @@ def int8_sibling(model_path: Path) -> Path:
 def choose_int8_model(model_path: Path, int8_path: Path | None, precision: str, provider: str) -> Path | None:
     """The int8 model to run, or None for fp32. precision "auto" takes a calibrated sibling only where the CPU
     provider runs it (static QDQ int8 is the CPU's fast path; GPU providers get their speed from fp32/fp16)."""
-    if precision == "fp32":
+    if precision in ("fp32", "fp16", "bf16"):
         if int8_path is not None:
-            raise ModelError(f"{int8_path}: an int8 model was given but --precision is fp32")
+            raise ModelError(f"{int8_path}: an int8 model was given but --precision is {precision}")
         return None
     if int8_path is not None:
         return int8_path
@@ -277,7 +180,7 @@ def choose_int8_model(model_path: Path, int8_path: Path | None, precision: str, 
                 f"exist beside it (make one with `trainer calibrate RUN_DIR`)"
             )
         return sibling
-    on_cpu = resolve_providers(provider)[0] == PROVIDER_NAMES["cpu"]
+    on_cpu = provider == "openvino" or resolve_providers(provider)[0] == PROVIDER_NAMES["cpu"]
     return sibling if sibling.is_file() and on_cpu else None
 
 
@@ -301,10 +204,10 @@ def check_card(card: ModelCard, path: Path, expected_topology: str | None, expec
         raise ModelError(f"{path}: metadata {PREFIX}input_hw {card.input_hw} is not a usable rows,columns size")
 
 
-def check_graph(session: ort.InferenceSession, card: ModelCard, path: Path) -> None:
+def check_graph(inputs: list[TensorInfo], outputs: list[TensorInfo], card: ModelCard, path: Path) -> None:
     """The graph's tensors must agree with the card: input image (N,1,H,W) uint8, vertices (N,V,3), coeffs (N,K)."""
-    inputs = {i.name: i for i in session.get_inputs()}
-    outputs = {o.name: o for o in session.get_outputs()}
+    inputs = {i.name: i for i in inputs}
+    outputs = {o.name: o for o in outputs}
     if INPUT_NAME not in inputs or len(inputs) != 1:
         raise ModelError(f"{path}: expected exactly one input named {INPUT_NAME!r}, found {sorted(inputs)}")
     image = inputs[INPUT_NAME]
