@@ -7,7 +7,7 @@ Providers as the command line names them: "cpu" (onnxruntime's CPU provider), "c
 
 from pathlib import Path
 
-import onnxruntime as ort
+import onnxruntime
 
 from solver_node.backends import ov
 from solver_node.backends.base import PRECISIONS, Backend, LoadOptions, ModelError, TensorInfo
@@ -30,7 +30,7 @@ __all__ = [
 def provider_available(provider: str) -> bool:
     if provider == "openvino":
         return ov.available()
-    return PROVIDER_NAMES[provider] in ort.get_available_providers()
+    return PROVIDER_NAMES[provider] in onnxruntime.get_available_providers()
 
 
 def precisions(provider: str) -> tuple[str, ...]:

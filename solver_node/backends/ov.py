@@ -16,6 +16,7 @@ import numpy as np
 
 from formats.model_file import read_card
 from solver_node.backends.base import (
+    INPUT_NAME,
     OUTPUT_COEFFS,
     OUTPUT_VERTICES,
     Backend,
@@ -59,10 +60,18 @@ def version() -> str:
     return ov.get_version()
 
 
+def port_name(port) -> str:
+    """The ONNX tensor name of a port (OpenVINO also gives it the names of the nodes it fused into it)."""
+    names = port.get_names()
+    known = names & {INPUT_NAME, OUTPUT_VERTICES, OUTPUT_COEFFS}
+    return next(iter(known)) if known else port.get_any_name()
+
+
 class OpenVinoBackend(Backend):
     name = "openvino"
 
-    def __init__(self, path, precision: str, options: LoadOptions):
+    def __init__(self, path, precision: str, options: LoadOptions, host_head: bool | None = None):
+        """host_head: apply the output layer on the host in float32 (default: for bf16 only)."""
         super().__init__(path, precision, options)
         if precision not in HINTS:
             raise ModelError(f"{self.path}: OpenVINO runs fp32, bf16 or int8, not {precision!r}")
@@ -80,7 +89,7 @@ class OpenVinoBackend(Backend):
         except Exception as error:  # OpenVINO raises RuntimeError subclasses of its own for bad files
             raise ModelError(f"{self.path}: OpenVINO cannot read the model ({type(error).__name__}: {error})") from None
         self._graph = model
-        self.host_head = precision == "bf16"
+        self.host_head = precision == "bf16" if host_head is None else host_head
         if self.host_head:
             card = read_card(self.path)
             self._basis = np.ascontiguousarray(card.basis, np.float32)  # (K, 3V)
@@ -106,6 +115,9 @@ class OpenVinoBackend(Backend):
         if precision == "bf16" and "bf16" not in actual:
             raise ModelError(f"{self.path}: asked OpenVINO for bf16 but it compiled the model in {actual}")
         self._request = self.compiled.create_infer_request()
+        names = [port_name(port) for port in self.compiled.outputs]
+        self._coeffs_index = names.index(OUTPUT_COEFFS)
+        self._vertices_index = None if self.host_head else names.index(OUTPUT_VERTICES)
         self._devices = ",".join(self.compiled.get_property("EXECUTION_DEVICES"))
 
     @property
@@ -119,10 +131,9 @@ class OpenVinoBackend(Backend):
             vertices = coeffs @ self._basis
             vertices += self._mean
             return vertices.reshape(len(batch), self._vertex_count, 3), coeffs
-        outputs = {o.get_any_name(): o for o in self.compiled.outputs}
         # The request reuses its output buffers on the next run: the caller gets its own copies.
-        vertices = self._request.get_tensor(outputs[OUTPUT_VERTICES]).data.copy()
-        coeffs = self._request.get_tensor(outputs[OUTPUT_COEFFS]).data.copy()
+        vertices = self._request.get_output_tensor(self._vertices_index).data.copy()
+        coeffs = self._request.get_output_tensor(self._coeffs_index).data.copy()
         return vertices, coeffs
 
     def signature(self):
@@ -131,7 +142,7 @@ class OpenVinoBackend(Backend):
             for port in ports:
                 dims = [d.get_length() if d.is_static else None for d in port.get_partial_shape()]
                 kind = ELEMENT_TYPES.get(port.get_element_type().get_type_name(), str(port.get_element_type()))
-                out.append(TensorInfo(port.get_any_name(), kind, dims))
+                out.append(TensorInfo(port_name(port), kind, dims))
             return out
 
         return infos(self._graph.inputs), infos(self._graph.outputs)

@@ -32,3 +32,24 @@ def tiny_model(tmp_path_factory):
     path = tmp_path_factory.mktemp("model") / "model.onnx"
     card = make_test_model(path, grid_mesh(), input_hw=INPUT_HW, seed=0)
     return path, card
+
+
+@pytest.fixture(scope="session")
+def model_dir(tiny_model, tmp_path_factory):
+    """A run folder as `trainer export` + `trainer calibrate` leave it: model.onnx, model_int8.onnx (QDQ, calibrated
+    on face-like frames) and model_frames.npy (held-out frames for the solver's precision check)."""
+    import shutil
+
+    from formats.model_file import write_check_frames
+    from formats.preprocess import preprocess
+    from tests.solver.helpers import face_like_frames
+    from trainer.training.quantize import quantize_model
+
+    path, card = tiny_model
+    directory = tmp_path_factory.mktemp("run")
+    shutil.copy(path, directory / "model.onnx")
+    frames = face_like_frames(24, card.source_size)
+    images = np.stack([preprocess(f, card.crop, card.input_hw) for f in frames])
+    quantize_model(directory / "model.onnx", directory / "model_int8.onnx", images[:16])
+    write_check_frames(directory / "model.onnx", images[16:])
+    return directory

@@ -9,7 +9,7 @@ import onnxruntime as ort
 import pytest
 import torch
 
-from formats.model_file import read_card
+from formats.model_file import read_card, read_check_frames
 from trainer.actordir import ActorDirError
 from trainer.training import train as train_module
 from trainer.training.networks import build_network
@@ -55,6 +55,9 @@ def test_tiny_fit_loss_falls_and_exports(tiny_run, small_actor):
     assert card.actor == "testactor" and card.input_hw == (48, 64) and card.crop == (0, 0, 128, 96)
     assert np.isfinite(card.val_rmse_mm) and card.coeff_cov.shape == (160, 160) and card.confidence_threshold > 0
     assert card.whitening_std == pytest.approx(float(net.whitening_std))
+    # held-out check frames beside the model, for the solver's precision check (formats.model_file)
+    check = read_check_frames(tiny_run / "model.onnx", card.input_hw)
+    assert check is not None and 0 < len(check) <= 32 and check.std() > 0
     # eval wrote its figures and plots
     figures = json.loads((tiny_run / "eval.json").read_text())
     assert figures["rmse_mm"] == pytest.approx(card.val_rmse_mm, rel=1e-3)

@@ -22,6 +22,7 @@ from torch import nn
 
 from common.atomic import commit, fsync_file, partial_path
 from common.errors import FacecapError
+from formats.model_file import write_check_frames
 from protocol.model_card import ModelCard
 from protocol.topology import topology_hash
 from trainer.training.confidence import DEFINITION, calibrate_threshold, coefficient_stats
@@ -220,6 +221,8 @@ def make_test_model(
     return export_model(net, card, path)
 
 
+CHECK_FRAMES = 32  # validation frames written beside the model for the solver's precision check
+
 # Training frames used for the coefficient statistics: an even subsample is plenty for a 160-d covariance.
 COEFF_STATS_MAX_FRAMES = 4000
 
@@ -273,6 +276,8 @@ def export_run(run_dir, actor_dir=None, out_path=None, log=print) -> ModelCard:
     )
     out_path = Path(out_path) if out_path else run_dir / "model.onnx"
     written = export_model(net, card, out_path)
+    # Held-out frames beside the model: the solver checks a faster precision against fp32 on them.
+    write_check_frames(out_path, val.subsample(CHECK_FRAMES).images)
     log(
         f"exported {out_path}: val RMSE {written.val_rmse_mm:.3f} mm, train RMSE {written.train_rmse_mm:.3f} mm, "
         f"confidence threshold {written.confidence_threshold:.2f}"
