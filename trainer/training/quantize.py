@@ -81,6 +81,10 @@ def quantize_model(float_path, out_path, calibration_images: np.ndarray, keep_ou
             FrameReader(calibration_images),
             quant_format=QuantFormat.QDQ,
             per_channel=True,
+            # 7-bit weights: without VNNI (AVX2, AVX-512F) the u8 x s8 kernels add pairs of products in int16 and
+            # saturate, which turned this network's output into noise on an AVX2-only AMD EPYC. A model is
+            # exported once and solved on whatever CPU the node lands on, so it must be safe on all of them.
+            reduce_range=True,
             activation_type=QuantType.QUInt8,
             weight_type=QuantType.QInt8,
             nodes_to_exclude=exclude,
