@@ -25,6 +25,7 @@ import numpy as np
 
 from common.errors import FacecapError
 from formats.actordir import ActorLayoutError, read_actor_files
+from formats.cvfiles import video_capture
 from formats.media import open_frames
 
 STREAM_TIMEOUT_MS = 5000  # a network stream silent this long is treated as lost
@@ -145,7 +146,7 @@ class CameraSource(Source):
             cap = cv2.VideoCapture(self.target)
         else:
             # Without timeouts FFmpeg can wait forever on a dead stream; then no reconnect would happen.
-            cap = cv2.VideoCapture(
+            cap = video_capture(
                 self.target,
                 cv2.CAP_FFMPEG,
                 [cv2.CAP_PROP_OPEN_TIMEOUT_MSEC, STREAM_TIMEOUT_MS, cv2.CAP_PROP_READ_TIMEOUT_MSEC, STREAM_TIMEOUT_MS],

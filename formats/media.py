@@ -3,7 +3,8 @@
 `open_frames(path)` returns a FrameSource yielding BGR uint8 frames in order, one at a time, so a
 shot of thousands of 1200x1600 frames never sits in memory. Video goes through OpenCV's FFmpeg
 backend, falling back to PyAV where OpenCV cannot open a file; image sequences (PNG, JPEG, 8/16-bit
-TIFF) through cv2.imread. Every error names the file and the frame. Must never crop, resize or
+TIFF) are decoded by OpenCV from the bytes Python read. Every OpenCV open goes through `formats.cvfiles`
+(any path, also one that is not UTF-8). Every error names the file and the frame. Must never crop, resize or
 convert to gray (that is `formats.preprocess`, the one shared function), and never import torch.
 """
 
@@ -20,6 +21,7 @@ import cv2
 import numpy as np
 
 from common.errors import FacecapError
+from formats.cvfiles import PathNotOpenable, read_image, video_capture
 from formats.preprocess import to_uint8
 
 VIDEO_SUFFIXES = (".mp4", ".mkv", ".mov", ".avi", ".m4v", ".webm")
@@ -135,7 +137,7 @@ class ImageSequence(FrameSource):
                 fh.seek(max(0, file.stat().st_size - 4096))
                 if b"\xff\xd9" not in fh.read():
                     raise MediaError(file, "truncated JPEG (no end-of-image marker)", index)
-        image = cv2.imread(str(file), cv2.IMREAD_UNCHANGED)
+        image = read_image(file, cv2.IMREAD_UNCHANGED)
         if image is None:
             raise MediaError(file, "unreadable or truncated image", index)
         if image.dtype not in (np.uint8, np.uint16):
@@ -158,7 +160,11 @@ class OpenCVVideo(FrameSource):
 
     def __init__(self, path):
         self.path = Path(path)
-        self._cap = cv2.VideoCapture(str(path), cv2.CAP_FFMPEG)
+        self._cap = None
+        try:
+            self._cap = video_capture(path, cv2.CAP_FFMPEG)
+        except PathNotOpenable as error:
+            raise MediaError(path, str(error).split(": ", 1)[-1]) from None
         if not self._cap.isOpened():
             raise MediaError(path, "OpenCV cannot open this video (unknown container/codec or damaged file)")
         self.frame_count = int(round(self._cap.get(cv2.CAP_PROP_FRAME_COUNT)))

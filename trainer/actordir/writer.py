@@ -25,6 +25,7 @@ import numpy as np
 from common.atomic import commit, fsync_dir, partial_path
 from common.errors import OutputExists
 from formats.actordir import REQUIRED_UNITS, SHOT_KINDS, SPLITS, sha256_file
+from formats.cvfiles import video_writer
 from formats.media import MediaError, open_frames
 from formats.mesh import Mesh, write_obj
 from formats.pointcache import NpyStreamWriter
@@ -151,9 +152,7 @@ class ShotWriter:
         width, height = self.actor.source_size
         path = self.dir / CODECS[self.actor.codec]
         if self.actor.codec == "ffv1":
-            video = cv2.VideoWriter(
-                str(path), cv2.CAP_FFMPEG, cv2.VideoWriter_fourcc(*"FFV1"), self.actor.fps, (width, height)
-            )
+            video = video_writer(path, cv2.CAP_FFMPEG, cv2.VideoWriter_fourcc(*"FFV1"), self.actor.fps, (width, height))
             if not video.isOpened():
                 raise RuntimeError(f"{path}: OpenCV could not open an FFV1 writer (needs its FFmpeg backend)")
             return _BackgroundEncoder(_CvVideo(video), path)

@@ -81,7 +81,8 @@ class RunLog:
 
     def __call__(self, message: str) -> None:
         record = self._logger.makeRecord(self._logger.name, logging.INFO, __file__, 0, message, None, None)
-        with open(self.run_dir / "log.txt", "a") as fh:
+        # A path that is not UTF-8 (a Latin-1 share) appears as \xNN rather than failing the run.
+        with open(self.run_dir / "log.txt", "a", encoding="utf-8", errors="backslashreplace") as fh:
             fh.write(self._file_format.format(record) + "\n")
         if self.quiet:
             return
