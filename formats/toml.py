@@ -43,23 +43,31 @@ def _key(key: str) -> str:
     return key if _BARE_KEY.fullmatch(key) else _value(key)
 
 
+def _is_table_array(value) -> bool:
+    return isinstance(value, (list, tuple)) and bool(value) and all(isinstance(v, dict) for v in value)
+
+
 def dumps(data: dict) -> str:
-    """Top-level keys first, then one [table] per nested dict (one level deep, as our files need)."""
+    """Top-level keys first, then one [table] per nested dict and one [[table]] per dict of a list of
+    dicts (one level deep, as our files need). A None value inside a table is left out (TOML has no null)."""
     lines = []
     tables = []
     for key, value in data.items():
         if isinstance(value, dict):
-            tables.append((key, value))
+            tables.append((key, value, False))
+        elif _is_table_array(value):
+            tables.extend((key, table, True) for table in value)
         else:
             lines.append(f"{_key(key)} = {_value(value)}")
-    for name, table in tables:
+    for name, table, repeated in tables:
         if lines:
             lines.append("")
-        lines.append(f"[{_key(name)}]")
+        lines.append(f"[[{_key(name)}]]" if repeated else f"[{_key(name)}]")
         for key, value in table.items():
             if isinstance(value, dict):
                 raise TypeError(f"TOML writer supports one table level; [{name}].{key} is a table")
-            lines.append(f"{_key(key)} = {_value(value)}")
+            if value is not None:
+                lines.append(f"{_key(key)} = {_value(value)}")
     return "\n".join(lines) + "\n"
 
 

@@ -44,6 +44,7 @@ from formats.mesh import (
 )
 from formats.pointcache import PointCacheError, read_npy, read_pc2
 from formats.preprocess import Crop
+from formats.rig import ActorRig, read_rig
 from trainer.actordir.errors import ActorDirError, Problem
 
 __all__ = ["SHOT_KINDS", "SPLITS", "REQUIRED_UNITS", "Actor", "Shot", "load_actor", "check_actor"]
@@ -88,6 +89,7 @@ class Actor:
     template: Mesh
     shots: list[Shot] = field(default_factory=list)
     notes: str = ""
+    rig: ActorRig | None = None  # rig/ (formats.rig), when the actor_dir has one
 
     @property
     def train_shots(self) -> list[Shot]:
@@ -153,6 +155,7 @@ def _inspect(root: Path, decode: str, progress) -> tuple[Actor | None, list[Prob
     meta = read_actor_toml(root, report) or {"fps": None, "source_size": None}
     template = _check_template(root, report)
     vertex_count = template.vertex_count if template is not None else None
+    rig = read_rig(root, template.vertices, template.triangles, report) if template is not None else None
 
     shots_root = root / "shots"
     if not shots_root.is_dir():
@@ -213,6 +216,7 @@ def _inspect(root: Path, decode: str, progress) -> tuple[Actor | None, list[Prob
         template=template,
         shots=shots,
         notes=meta.get("notes", ""),
+        rig=rig,
     )
     return actor, problems
 
