@@ -330,11 +330,12 @@ class Publisher(_Closing):
 
     def send_bytes(self, data: bytes) -> int:
         """Publish an already-encoded message (a replayed recording): it must be one whole valid message."""
+        self.sent += 1  # before the send: a peer that has the message and asks for stats finds it counted
         try:
             self._sock.send(data, zmq.NOBLOCK, copy=_copy(data))
         except zmq.Again:  # only with XPUB_NODROP, which we never set; keep the never-block promise anyway
+            self.sent -= 1
             return 0
-        self.sent += 1
         self._last_send_s = time.monotonic()
         return len(data)
 
@@ -455,8 +456,12 @@ class Pusher(_Closing):
                 f"{self.endpoint}: no puller took a message for {timeout_ms} ms "
                 f"(is the receiving node running and connected?)"
             )
-        self._sock.send(data, copy=_copy(data))
-        self.sent += 1
+        self.sent += 1  # counted before it leaves, as in Publisher.send_bytes
+        try:
+            self._sock.send(data, copy=_copy(data))
+        except BaseException:
+            self.sent -= 1
+            raise
         return len(data)
 
 

@@ -313,12 +313,14 @@ class OnlineSolver:
             return
         solve_ns = time.monotonic_ns() - t0
         confidence = self.scorer.score(coeffs)
-        e2e_ms, published = [], 0
+        # Build and count the whole batch before the first message leaves: a client that has received a
+        # vertex frame and then asks `stats` must find it counted (the guarantee in solver_node/stats.py).
+        outgoing, e2e_ms = [], []
         for i, frame in enumerate(batch):
             src = frame.header
             header = Header(self.stream_id, self.seq, src.t_capture_ns, src.t_wall_ns, src.timecode)
             t_publish_ns = time.monotonic_ns()
-            for message in vertex_frames(
+            outgoing += vertex_frames(
                 self.config.encodings,
                 header,
                 vertices[i],
@@ -330,14 +332,14 @@ class OnlineSolver:
                 source_stream=src.stream,
                 source_seq=src.seq,
                 confidence=float(confidence[i]),
-            ):
-                self._publisher.send(message)
-                published += 1
+            )
             self.seq += 1
             gap_ns = t_publish_ns - src.t_capture_ns
             if 0 <= gap_ns < SAME_HOST_LATENCY_LIMIT_NS:
                 e2e_ms.append(gap_ns / 1e6)
-        self.stats.solved(len(batch), solve_ns / 1e6, e2e_ms, confidence.tolist(), published)
+        self.stats.solved(len(batch), solve_ns / 1e6, e2e_ms, confidence.tolist(), len(outgoing))
+        for message in outgoing:
+            self._publisher.send(message)
 
     # --- control -----------------------------------------------------------------------------------
 

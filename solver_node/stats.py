@@ -2,6 +2,13 @@
 
 Written by the receive and solve threads, read by the control thread. It must never block for long:
 every method holds the lock only to append or copy.
+
+Ordering guarantee: a vertex frame is counted before it is sent. The solve thread adds a batch to
+`frames_solved`, `messages_published` and `last_seq` (and the publisher adds it to `messages_sent`) before
+the first of its messages leaves the socket, so a client that has received a vertex frame and then asks
+`stats` always finds that frame counted; in lossless mode, once it has received every frame it sent, the
+counters equal its own counts exactly, with no wait. The converse does not hold: a frame may be counted a
+moment before it arrives.
 """
 
 import threading

@@ -63,15 +63,6 @@ def request(context: zmq.Context, endpoint: str, kind_or_bytes, timeout_s: float
         sock.close()
 
 
-def wait_until(predicate, timeout_s: float = 5.0, interval_s: float = 0.01) -> bool:
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        if predicate():
-            return True
-        time.sleep(interval_s)
-    return predicate()
-
-
 def face_like_frames(count: int, size_wh, seed: int = 0) -> np.ndarray:
     """(count, h, w, 3) BGR frames: a lit ellipse 'face' whose mouth opens and eyes move over time."""
     w, h = size_wh

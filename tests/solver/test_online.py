@@ -30,8 +30,8 @@ from tests.solver.helpers import (
     receive,
     request,
     subscriber,
-    wait_until,
 )
+from tests.waiting import wait_until
 
 
 @pytest.fixture
@@ -106,12 +106,48 @@ def test_lossless_every_frame_in_order_all_encodings(model, context):
         # f16 must be the published f32 result rounded, not a different solve
         f16 = np.stack([m.data for m in by_encoding["f16"]])
         np.testing.assert_array_equal(f16, np.stack([m.data for m in by_encoding["f32"]]).astype(np.float16))
-        assert wait_until(lambda: node.stats_dict()["frames_solved"] == len(sent))
+        # counted before sent (solver_node/stats.py): every frame received is already in the counters
         stats = request(context, node.endpoints["control"], "stats").stats
         assert stats["frames_received"] == stats["frames_solved"] == len(sent)
         assert stats["frames_skipped"] == 0 and stats["frames_lost"] == 0
         assert stats["messages_published"] == 3 * len(sent)
     finally:
+        node.stop()
+
+
+def test_every_vertex_frame_is_counted_before_it_leaves(model, context):
+    """The stats guarantee, checked at the moment each message is handed to the socket: a client can only
+    receive a message after that moment, so whatever it asks afterwards includes the frame."""
+    push, endpoint = bound_socket(context, zmq.PUSH)
+    node = start_node(
+        model, context, endpoint, frames_pattern="pull", lossless=True, max_batch=4, encodings=["f32", "f16"]
+    )
+    publisher, real_send, at_send = node._publisher, node._publisher.send, []
+
+    def send_and_note_counters(message):
+        if isinstance(message, VertexFrame):
+            stats = node.stats_dict()
+            at_send.append((message.source_seq, stats["frames_solved"], stats["messages_published"]))
+        return real_send(message)
+
+    publisher.send = send_and_note_counters
+    try:
+        verts = ready_subscriber(context, node, ["verts/f32", "verts/f16"])
+        images = random_images(12, INPUT_HW, seed=3)
+        for seq in range(len(images)):
+            push.send(encode(make_frame(seq, images[seq])))
+        got = collect(verts, 2 * len(images))
+        assert len(got) == 2 * len(images)
+        assert [seq for seq, _, _ in at_send] == [m.source_seq for m in got]
+        for i, (seq, frames_solved, messages_published) in enumerate(at_send):
+            assert frames_solved >= seq + 1, f"vertex frame for source seq {seq} left before it was counted"
+            assert messages_published >= i + 1, f"message {i} left before it was counted"
+        # and over the wire: the reply to a request made after the last frame arrived counts all of them
+        stats = request(context, node.endpoints["control"], "stats").stats
+        assert stats["frames_solved"] == len(images) and stats["messages_published"] == 2 * len(images)
+        assert stats["last_seq"] == max(m.header.seq for m in got)
+    finally:
+        publisher.send = real_send
         node.stop()
 
 
@@ -134,7 +170,7 @@ def test_latest_only_skips_stale_frames_under_overload(model, context):
             pub.send(encode(make_frame(seq, image)))
             seq += 1
             assert seq < 500, "solver never answered a frame"
-        wait_until(lambda: collect(verts, 1, timeout_s=0.05) == [], 2)
+        wait_until(lambda: collect(verts, 1, timeout_s=0.05) == [], 5, what="the vertex stream to fall silent")
         node.model.solve = slow_solve
         first = seq
         for seq in range(first, first + 200):
@@ -173,8 +209,6 @@ def test_bad_input_is_counted_and_the_node_keeps_serving(model, context):
         push.send(good)
         got = collect(verts, 2)
         assert [m.source_seq for m in got] == [4, 5]
-        # the counters are updated just after publishing: let the solve thread get there
-        assert wait_until(lambda: node.stats_dict()["frames_solved"] == 2)
         stats = request(context, node.endpoints["control"], "stats").stats
         assert stats["drops_bad_message"] == 3
         assert stats["drops_wrong_size"] == 2
@@ -325,7 +359,7 @@ def test_lossless_subscriber_solves_every_frame_in_order(model, context):
         while not collect(verts, 1, timeout_s=0.05):  # until the node's subscription has joined
             publisher.send(make_frame(probe, image))
             probe += 1
-        wait_until(lambda: not collect(verts, 1, timeout_s=0.05), 2)
+        wait_until(lambda: not collect(verts, 1, timeout_s=0.05), 5, what="the vertex stream to fall silent")
         first = probe + 10
         for seq in range(first, first + 150):
             publisher.send(make_frame(seq, image))
