@@ -17,12 +17,16 @@ from common.errors import FacecapError
 from formats.preprocess import Crop, PreprocessError
 from protocol.curve import CurveClient, CurveServer
 from protocol.sockets import CONTROL_ENDPOINT, FRAMES_ENDPOINT, VERTS_ENDPOINT
+from solver_node import autoselect
+from solver_node.backends import PRECISIONS, PROVIDERS
 from solver_node.batch import parse_formats, solve_inputs
 from solver_node.frames import parse_encodings
-from solver_node.model import PROVIDER_ORDER, SessionTuning, SolverModel, choose_int8_model
+from solver_node.model import SessionTuning, SolverModel, choose_int8_model
 from solver_node.online import OnlineConfig, OnlineSolver
 
 log = logging.getLogger("solver_node")
+
+AUTO_BATCH = 16  # batch mode with --batch 0: backends are compared at this size before the batch size is tuned
 
 
 def _common(function):
@@ -47,16 +51,18 @@ def _common(function):
         ),
         click.option(
             "--precision",
-            type=click.Choice(["auto", "fp32", "int8"]),
+            type=click.Choice(("auto",) + PRECISIONS),
             default="auto",
-            help="auto = the calibrated int8 model when one exists and the CPU provider runs it "
-            "(about 3.5x faster there), else fp32.",
+            help="auto = measured at start-up: the fastest precision whose vertices stay within 0.1 mm of fp32 "
+            "on the model's check frames (int8 needs MODEL_int8.onnx, bf16 a CPU with AVX-512 BF16 or AMX, "
+            "fp16 TensorRT).",
         ),
         click.option(
             "--provider",
-            type=click.Choice(("auto",) + PROVIDER_ORDER),
+            type=click.Choice(("auto",) + PROVIDERS),
             default="auto",
-            help="Execution provider; auto = TensorRT, then CUDA, then CPU.",
+            help="cpu (onnxruntime), openvino, cuda, tensorrt; auto = measured at start-up, the choice cached "
+            "per model and machine in $FACECAP_CACHE_DIR (default ~/.cache/facecap).",
         ),
         click.option("--threads", type=click.IntRange(0, 256), default=0, help="Intra-op threads; 0 = physical cores."),
         click.option(
@@ -77,7 +83,21 @@ def _common(function):
     return function
 
 
-def _open_model(model_path, int8_path, precision, provider, threads, spin, expect_topology) -> SolverModel:
+def _open_model(
+    model_path, int8_path, precision, provider, threads, spin, expect_topology, batch_sizes=(1,)
+) -> SolverModel:
+    tuning = SessionTuning(intra_op_threads=threads, spin=spin)
+    if "auto" in (provider, precision):
+        model, _ = autoselect.choose(
+            model_path,
+            provider=provider,
+            precision=precision,
+            int8_path=int8_path,
+            batch_sizes=batch_sizes,
+            tuning=tuning,
+            expected_topology=expect_topology,
+        )
+        return model
     int8_path = choose_int8_model(Path(model_path), int8_path and Path(int8_path), precision, provider)
     if int8_path is not None:
         log.info("running the int8 model %s (precision %s)", int8_path, precision)
@@ -86,7 +106,8 @@ def _open_model(model_path, int8_path, precision, provider, threads, spin, expec
         provider=provider,
         expected_topology=expect_topology,
         int8_path=int8_path,
-        tuning=SessionTuning(intra_op_threads=threads, spin=spin),
+        precision=precision,
+        tuning=tuning,
     )
 
 
@@ -113,7 +134,7 @@ def _curve_configs(secret, clients, server_key, connect_bind):
 @click.group(cls=Group, context_settings=CONTEXT)
 @config_option()
 def main():
-    """Solve face vertices from head-cam frames with an actor's model.onnx (onnxruntime)."""
+    """Solve face vertices from head-cam frames with an actor's model.onnx (onnxruntime or OpenVINO)."""
 
 
 @main.command(cls=Command, context_settings=CONTEXT)
@@ -208,7 +229,9 @@ def online(
     except ValueError as error:
         raise click.BadParameter(str(error), param_hint="--encodings") from None
     server_curve, frames_curve = _curve_configs(curve_secret, curve_clients, curve_server_key, connect_bind)
-    model = _open_model(model_path, int8_path, precision, provider, threads, spin, expect_topology)
+    model = _open_model(
+        model_path, int8_path, precision, provider, threads, spin, expect_topology, [max_batch if lossless else 1]
+    )
     config = OnlineConfig(
         frames=connect,
         publish=publish,
@@ -299,7 +322,9 @@ def batch(
             crop_rect = Crop.parse(crop).as_tuple()
         except PreprocessError as error:
             raise click.BadParameter(str(error), param_hint="--crop") from None
-    model = _open_model(model_path, int8_path, precision, provider, threads, spin, expect_topology)
+    model = _open_model(
+        model_path, int8_path, precision, provider, threads, spin, expect_topology, [batch_size or AUTO_BATCH]
+    )
     results = solve_inputs(
         model,
         [Path(p) for p in inputs],

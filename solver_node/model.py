@@ -99,6 +99,7 @@ class SolverModel:
         self.input_hw = tuple(self.card.input_hw)
         self.coeff_count = int(self.card.basis.shape[0])
         self.warmed_batches: set[int] = set()
+        self.choice = None  # solver_node.autoselect.Choice when the backend was chosen by measurement
 
     def solve(self, images: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         batch = self._as_input(images)
@@ -149,6 +150,14 @@ class SolverModel:
             if best is None or fps > best_fps * 1.03:
                 best, best_fps = n, fps
         return best
+
+    def stats_fields(self) -> dict:
+        """What runs the model, for the node's `stats`: backend, precision, and how they were chosen."""
+        return {
+            "backend": self.backend.name,
+            "precision": self.precision,
+            "backend_choice": self.choice.summary() if self.choice is not None else "forced",
+        }
 
     def describe(self) -> str:
         return (

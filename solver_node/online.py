@@ -391,6 +391,7 @@ class OnlineSolver:
                 "quantization": self.model.quantization,
                 "encodings": ",".join(self.config.encodings),
                 "last_seq": self.seq - 1,
+                **self.model.stats_fields(),
             }
         )
         return out

@@ -3,3 +3,13 @@
 import os
 
 os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+
+import pytest  # noqa: E402
+
+
+@pytest.fixture(autouse=True, scope="session")
+def _private_cache_dir(tmp_path_factory):
+    """The solver's provider-choice cache (solver_node.autoselect) goes to a temporary folder, never ~/.cache,
+    for this process and every node it starts."""
+    os.environ["FACECAP_CACHE_DIR"] = str(tmp_path_factory.mktemp("facecap-cache"))
+    yield

@@ -43,7 +43,9 @@ model = "{model}"
 connect = "{frames_ep}"
 publish = "{verts_ep}"
 control = "{control_ep}"
+# forced: a measured backend choice takes seconds at a model's first start, and this shot lasts 0.6 s
 precision = "fp32"
+provider = "cpu"
 threads = 1
 
 [recorder]

@@ -149,6 +149,11 @@ def test_batch_resumes_after_kill(tiny_model, model, tmp_path):
         "--no-progress",
         "--threads",
         "1",
+        # the reference below is onnxruntime fp32, compared bit for bit
+        "--provider",
+        "cpu",
+        "--precision",
+        "fp32",
     ]
     env = {**os.environ, "PYTHONPATH": str(REPO)}
     process = subprocess.Popen(command, cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
