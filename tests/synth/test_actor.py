@@ -7,7 +7,7 @@ from click.testing import CliRunner
 from formats.preprocess import Crop
 from trainer.actordir import check_actor, load_actor
 from trainer.cli import main as trainer_main
-from trainer.synth.actor import SHOT_FRAMES_RANGE, actor_plan, plan_shots, shot_performance
+from trainer.synth.actor import SHOT_FRAMES_RANGE, actor_plan, plan_shots, shot_micro_motion, shot_performance
 from trainer.synth.face import FaceModel
 from trainer.synth.render import CameraRenderer, HeadPose
 
@@ -56,8 +56,9 @@ def test_shots_hold_the_ground_truth_and_the_rendered_frames(actor_dir):
     plans = {p.name: p for p in actor_plan(MINUTES, SEED, FPS)}
     shot = next(s for s in actor.shots if s.kind == "pangram")
     controls, head, gain = shot_performance(plans[shot.name], SEED, FPS)
+    micro = shot_micro_motion(plans[shot.name], SEED, FPS, face.micro_count)
     stored = np.asarray(shot.vertices())
-    expected = np.stack([face.evaluate(c) for c in controls])
+    expected = np.stack([face.evaluate(c, m) for c, m in zip(controls, micro, strict=True)])
     np.testing.assert_array_equal(stored, expected)  # head-stabilised: no head motion in the vertices
     renderer = CameraRenderer(face, *SIZE)
     try:

@@ -31,6 +31,7 @@ from trainer.synth.performance import (
     generate_controls,
     generate_head_motion,
     generate_light_gain,
+    generate_micro_motion,
 )
 from trainer.synth.render import CameraRenderer, HeadPose
 
@@ -128,6 +129,12 @@ def shot_performance(plan: ShotPlan, seed: int, fps: float):
     return controls, head, gain
 
 
+def shot_micro_motion(plan: ShotPlan, seed: int, fps: float, count: int) -> np.ndarray:
+    """(T, count) micro-motion activations of one planned shot, from a stream of its own (the
+    controls, head motion and light of a shot do not change with the face's micro-motion)."""
+    return generate_micro_motion(plan.frames, fps, np.random.default_rng([seed, 0x5407, plan.index, 1]), count)
+
+
 def _dir_bytes(path: Path) -> int:
     return sum(p.stat().st_size for p in path.rglob("*") if p.is_file())
 
@@ -175,11 +182,12 @@ def synthesize_actor(
         ) as writer:
             for plan in plans:
                 controls, head, gain = shot_performance(plan, seed, fps)
+                micro = shot_micro_motion(plan, seed, fps, face.micro_count)
                 bar.set_postfix_str(plan.name)
                 with writer.add_shot(plan.name, plan.kind, plan.split, notes=f"seed {seed}, shot {plan.index}") as shot:
                     for t in range(plan.frames):
                         tic = time.perf_counter()
-                        vertices = face.evaluate(controls[t])
+                        vertices = face.evaluate(controls[t], micro[t])
                         frame = renderer.render(vertices, HeadPose.from_array(head[t]), float(gain[t]))
                         toc = time.perf_counter()
                         shot.append(frame, vertices)

@@ -5,8 +5,11 @@ features (nose, brow ridge, cheekbones, lips, chin) as displacements along the s
 mouth and the two eyes are slits in that grid (duplicated vertices), so the lips part and the lids
 open; separate shells add the eyeballs (gaze-rotatable), teeth and a mouth cavity. Expressions are
 smooth, localised displacement fields plus rotations (jaw about its hinge, lids and eyeballs about
-the eye centres). Coordinates are head-stabilised centimetres: +X the actor's left, +Y up, +Z out
-of the face, origin near the head's centre. Control names ending in _L act on the actor's left (+X).
+the eye centres), and on top of them the non-linear detail of trainer.synth.detail (correctives for
+combinations, lip contact and roll, expression wrinkles), all automatic functions of the controls,
+plus optional micro-motion (the skin's small motions beyond any rig). Coordinates are head-stabilised
+centimetres: +X the actor's left, +Y up, +Z out of the face, origin near the head's centre. Control
+names ending in _L act on the actor's left (+X).
 
 Must never import torch or GL, and must stay deterministic for a seed (the tests and every accuracy
 figure depend on regenerating the same actor).
@@ -19,6 +22,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from formats.mesh import Mesh
+from trainer.synth.detail import ExpressionDetail, MicroMotion
 
 CONTROL_NAMES = (
     "jaw_open",
@@ -312,6 +316,8 @@ class FaceModel:
             regions=self._regions(),
             uv=self.uv,
         )
+        self.micro = MicroMotion(self, rest, rest[:, 2] > 0, self.template.mask)
+        self.micro_count = self.micro.count
 
     # ----------------------------------------------------------------- geometry
     def _build_grid(self):
@@ -670,6 +676,7 @@ class FaceModel:
         self._lid_profile_all = np.concatenate([self.lid_profile, np.zeros(len(self.shell_rest))])
         self._lid_upper_all = np.concatenate([self.lid_upper, np.zeros(len(self.shell_rest))])
         self._lid_lower_all = np.concatenate([self.lid_lower, np.zeros(len(self.shell_rest))])
+        self.detail = ExpressionDetail(self, rest, front, lip_side, outside_lids)
 
     def _lid_angles(self, w):
         """Extra lid rotation (radians, per vertex) relative to the open rest pose."""
@@ -693,8 +700,11 @@ class FaceModel:
             )
         return np.radians(angles)
 
-    def evaluate(self, weights) -> np.ndarray:
-        """Control weights (C,) in CONTROL_NAMES order -> (V, 3) float32 head-stabilised cm."""
+    def evaluate(self, weights, micro=None) -> np.ndarray:
+        """Control weights (C,) in CONTROL_NAMES order -> (V, 3) float32 head-stabilised cm.
+
+        `micro`: optional (micro_count,) activations of the skin's small motions beyond the controls
+        (MicroMotion); a performance has them, a rig's shapes (micro=None) do not."""
         w = np.asarray(weights, dtype=np.float64).reshape(-1)
         if w.shape != (len(CONTROL_NAMES),):
             raise ValueError(
@@ -704,6 +714,9 @@ class FaceModel:
             raise ValueError("weights must be finite")
         pos = np.concatenate([self.grid_rest, self.shell_rest])
         pos = pos + np.tensordot(w[self._linear_index], self.linear_fields, axes=1)
+        pos = self.detail.apply(pos, w)  # correctives, lip contact and roll, wrinkles
+        if micro is not None:
+            pos = pos + self.micro.displacement(micro)
         # Lids (rotations about each eye's centre keep them on the lid shell, off the eyeball).
         pos = self._rotate_lids(pos, self._lid_angles(w), self._lid_eye_all)
         # Eyeballs turn about their centres.
@@ -732,6 +745,7 @@ class FaceModel:
         p[:, 0] = x_new + JAW_SIDE_SHIFT_CM * side * m
         p[:, 2] = z_new
         pos[moving] = p + self.hinge
+        pos = self.detail.contact(pos, w)  # pressed lips touch, whatever the fields and the jaw did
         return pos.astype(np.float32)
 
     def neutral_weights(self) -> np.ndarray:

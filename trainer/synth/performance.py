@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from trainer.synth.detail import MICRO_AMPLITUDE_CM
 from trainer.synth.face import CONTROL_NAMES, SIGNED_CONTROLS
 
 SHOT_KINDS = ("rom", "facs", "pangram", "in_character")
@@ -280,6 +281,14 @@ def _on_off_keys(rng, frames, fps, on_s, off_s):
         keys_t += [t, t + 0.3]
         keys_v += [keys_v[-1], [state]]
     return keys_t, keys_v
+
+
+def generate_micro_motion(frames: int, fps: float, rng: np.random.Generator, count: int) -> np.ndarray:
+    """(frames, count) activations of the face's small motions beyond the controls (detail.MicroMotion):
+    slow tone changes plus quicker twitches, each shape on its own, in cm at the shape's peak."""
+    slow = smooth_noise(rng, frames, fps, 1.5, count)
+    quick = smooth_noise(rng, frames, fps, 0.25, count)
+    return (MICRO_AMPLITUDE_CM * (0.8 * slow + 0.6 * quick)).astype(np.float32)
 
 
 def generate_head_motion(frames: int, fps: float, rng: np.random.Generator, amount: float = 1.0) -> np.ndarray:
