@@ -3,12 +3,15 @@
 Per input: a producer thread decodes and preprocesses (formats.media + formats.preprocess with
 the card's crop, or formats.take.TakeReader frames) into batches while the model solves the previous
 one; results stream into `<out>/<name>.pc2.partial` (formats.pointcache.PC2Writer), which doubles as the
-resume journal: a rerun after a crash or kill continues after the last complete sample. When the input
+resume journal: a rerun of the same model on the same footage after a crash or kill continues after the
+last checkpoint whose frames still hash as they did; another model's cache is refused (solver_node.owned_cache,
+with the folder's lock: one writer at a time). When the input
 is exhausted the frame count is checked against the source, the PC2 is renamed into place and the
 .npy / OBJ sequence / USD are written from it (each via a temporary name). Must never leave a final-named
 file that is incomplete, nor write a cache whose frame count differs from its input's.
 """
 
+import contextlib
 import logging
 import queue
 import threading
@@ -20,18 +23,21 @@ import numpy as np
 from tqdm import tqdm
 
 from common.errors import FacecapError
+from common.ownership import OutputLock
 from formats.media import MediaError, open_frames
-from formats.mesh import Mesh, obj_sequence_paths, write_obj_sequence
-from formats.pointcache import NpyStreamWriter, PC2Writer, PointCacheError, read_npy, read_pc2, read_pc2_header
+from formats.mesh import Mesh, write_obj_sequence
+from formats.pointcache import NpyStreamWriter, PC2Writer, PointCacheError, read_pc2, read_pc2_header
 from formats.preprocess import preprocess
 from formats.take import MANIFEST, TakeError, TakeReader
-from formats.usd import require_usd, usd_sample_count, write_usd
+from formats.usd import require_usd, write_usd
 from solver_node.model import SolverModel
+from solver_node.owned_cache import PRODUCER, OwnedCache
 
 log = logging.getLogger("solver_node.batch")
 
 FORMATS = ("pc2", "npy", "obj", "usd")
 FLUSH_INTERVAL_S = 2.0  # how much solved work a kill can cost at most
+CHECKPOINT_FRAMES = 256  # ... and at most this many frames: a resume starts from the last checkpoint
 PREFETCH_BATCHES = 3
 NPY_COPY_FRAMES = 1024  # frames per chunk when the .npy is written from the finished PC2
 CPU_BATCH_CANDIDATES = (1, 4, 8, 16)
@@ -171,12 +177,16 @@ def solve_inputs(
     *,
     batch_size: int = 0,
     formats=("pc2", "npy"),
-    restart: bool = False,
+    overwrite: bool = False,
     crop=None,
     progress: bool = True,
 ) -> list[BatchResult]:
     out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    with OutputLock(out_dir, PRODUCER):  # one writer per folder: a second run is refused naming this one
+        return _solve_locked(model, inputs, out_dir, batch_size, formats, overwrite, crop, progress)
+
+
+def _solve_locked(model, inputs, out_dir: Path, batch_size, formats, overwrite: bool, crop, progress) -> list:
     sources = [_Input(Path(p), model, crop) for p in inputs]
     names = [s.name for s in sources]
     duplicates = sorted({n for n in names if names.count(n) > 1})
@@ -196,19 +206,20 @@ def solve_inputs(
     results = []
     for source in sources:
         try:
-            results.append(_solve_one(model, source, out_dir, batch_size, list(formats), restart, progress))
+            results.append(_solve_one(model, source, out_dir, batch_size, list(formats), overwrite, progress))
         finally:
             source.close()
     return results
 
 
 def _solve_one(
-    model, source: _Input, out_dir: Path, batch_size: int, formats: list[str], restart: bool, progress: bool
+    model, source: _Input, out_dir: Path, batch_size: int, formats: list[str], overwrite: bool, progress: bool
 ) -> BatchResult:
     pc2_path = out_dir / f"{source.name}.pc2"
     outputs = _output_paths(out_dir, source.name, formats)
     result = BatchResult(source.path, source.frame_count, outputs)
-    if not restart and all(_complete(p, source.frame_count) for p in outputs):
+    owned = OwnedCache(out_dir, source.name, model, source.path, source.crop, outputs, overwrite)
+    if owned.already_solved():
         log.info(
             "%s: already solved (%d frames in %s); skipping",
             source.path,
@@ -218,16 +229,17 @@ def _solve_one(
         result.skipped = True
         return result
     vertex_count = model.card.vertex_count
+    owned.start_frame()
     try:
-        writer = PC2Writer(pc2_path, vertex_count, resume=not restart)
+        writer = PC2Writer(pc2_path, vertex_count, resume=True)
     except PointCacheError as error:
-        raise BatchError(f"{error}; rerun with --restart to discard it") from None
+        raise BatchError(f"{error}; rerun with --overwrite to discard it") from None
     start = writer.sample_count
     if start > source.frame_count:
         writer.abandon()
         raise BatchError(
             f"{writer.partial} holds {start} frames but {source.path} has only {source.frame_count}; "
-            f"it belongs to other footage: rerun with --restart"
+            f"it belongs to other footage: rerun with --overwrite"
         )
     result.resumed_from = start
     if start:
@@ -249,7 +261,7 @@ def _solve_one(
         smoothing=0.1,
     )
     done = start
-    last_flush = time.monotonic()
+    last_flush, last_checkpoint = time.monotonic(), start
     try:
         while True:
             item = batches.get()
@@ -262,11 +274,13 @@ def _solve_one(
                 raise BatchError(f"{source.path}: internal order error, expected frame {done}, got {first}")
             vertices, _ = model.solve(images)
             writer.append(vertices)
+            owned.appended(vertices)
             done += len(images)
             bar.update(len(images))
-            if time.monotonic() - last_flush > FLUSH_INTERVAL_S:
+            if time.monotonic() - last_flush > FLUSH_INTERVAL_S or done - last_checkpoint >= CHECKPOINT_FRAMES:
                 writer.flush()
-                last_flush = time.monotonic()
+                owned.checkpoint(writer.sample_count)
+                last_flush, last_checkpoint = time.monotonic(), done
         if done != source.frame_count or writer.sample_count != source.frame_count:
             raise BatchError(
                 f"{source.path}: {source.frame_count} frames declared but {done} decoded and "
@@ -276,7 +290,10 @@ def _solve_one(
     except BaseException:
         stop.set()
         _drain(batches)
-        writer.abandon()  # the .partial keeps every solved frame for the next run to resume from
+        with contextlib.suppress(OSError, ValueError):
+            writer.flush()  # the .partial keeps every solved frame for the next run to resume from
+            owned.checkpoint(writer.sample_count)
+        writer.abandon()
         raise
     finally:
         bar.close()
@@ -287,25 +304,9 @@ def _solve_one(
     _write_derived(model, pc2_path, out_dir, source.name, formats, source.fps)
     if "pc2" not in formats:
         pc2_path.unlink()
+    owned.complete(source.frame_count)
     log.info("%s: %d frames -> %s", source.path, source.frame_count, ", ".join(map(str, outputs)))
     return result
-
-
-def _complete(path: Path, frame_count: int) -> bool:
-    """An output from an earlier run that holds exactly frame_count frames (final names are only ever complete,
-    but the footage may have changed since)."""
-    if not path.exists():
-        return False
-    try:
-        if path.suffix == ".pc2":
-            return read_pc2_header(path)["sample_count"] == frame_count
-        if path.suffix == ".npy":
-            return read_npy(path).shape[0] == frame_count
-        if path.suffix == ".usdc":
-            return usd_sample_count(path) == frame_count
-        return len(obj_sequence_paths(path)) == frame_count
-    except (PointCacheError, OSError):
-        return False
 
 
 def _output_paths(out_dir: Path, name: str, formats: list[str]) -> list[Path]:

@@ -260,7 +260,12 @@ def online(
     default="pc2,npy",
     help="Comma-separated outputs: pc2, npy, obj (OBJ sequence), usd (.usdc mesh cache; usd-core).",
 )
-@click.option("--restart", is_flag=True, help="Ignore partial results of an interrupted run and start over.")
+@click.option(
+    "--overwrite",
+    is_flag=True,
+    help="Replace earlier results in --out, also another model's or footage's (without it they are refused), "
+    "and ignore partial ones.",
+)
 @click.option(
     "--crop",
     default=None,
@@ -283,7 +288,7 @@ def batch(
     out_dir,
     batch_size,
     formats,
-    restart,
+    overwrite,
     crop,
     progress,
 ):
@@ -306,7 +311,7 @@ def batch(
         Path(out_dir),
         batch_size=batch_size,
         formats=format_list,
-        restart=restart,
+        overwrite=overwrite,
         crop=crop_rect,
         progress=progress,
     )

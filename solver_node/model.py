@@ -14,6 +14,7 @@ import numpy as np
 import onnxruntime as ort
 
 from common.errors import FacecapError
+from common.ownership import sha256_file
 from formats.model_file import card_from_session, read_card
 from protocol import topology_hash
 from protocol.model_card import PREFIX, ModelCard, ModelCardError
@@ -177,18 +178,7 @@ class SolverModel:
             raise ModelError(str(error)) from None
         check_card(self.card, self.path, expected_topology, expected_vertex_count)
         if int8_path is not None:
-            int8_card = run_card
-            if (int8_card.topology_hash, int8_card.vertex_count, int8_card.input_hw) != (
-                self.card.topology_hash,
-                self.card.vertex_count,
-                self.card.input_hw,
-            ):
-                raise ModelError(
-                    f"{run_path}: int8 model does not match {self.path} (topology "
-                    f"{int8_card.topology_hash} vs {self.card.topology_hash}, vertices "
-                    f"{int8_card.vertex_count} vs {self.card.vertex_count}, input "
-                    f"{int8_card.input_hw} vs {self.card.input_hw}); calibrate it from the same run"
-                )
+            check_int8_identity(run_card, self.card, run_path, self.path)
         self.run_path = run_path
         self.quantization = run_card.quantization
         self.provider = self.session.get_providers()[0]
@@ -279,6 +269,39 @@ def choose_int8_model(model_path: Path, int8_path: Path | None, precision: str, 
         return sibling
     on_cpu = resolve_providers(provider)[0] == PROVIDER_NAMES["cpu"]
     return sibling if sibling.is_file() and on_cpu else None
+
+
+def check_int8_identity(int8_card: ModelCard, card: ModelCard, int8_path: Path, float_path: Path) -> None:
+    """The int8 model must be calibrated from this very float model, not merely one of the same shape: another
+    actor's or another seed's network has the same topology and sizes but other weights."""
+    if (int8_card.topology_hash, int8_card.vertex_count, tuple(int8_card.input_hw)) != (
+        card.topology_hash,
+        card.vertex_count,
+        tuple(card.input_hw),
+    ):
+        raise ModelError(
+            f"{int8_path}: int8 model does not match {float_path} (topology "
+            f"{int8_card.topology_hash} vs {card.topology_hash}, vertices "
+            f"{int8_card.vertex_count} vs {card.vertex_count}, input "
+            f"{int8_card.input_hw} vs {card.input_hw}); calibrate it from the same run"
+        )
+    recorded_sha = int8_card.extra.get("float_model_sha256")
+    recorded_id = int8_card.extra.get("float_model_id")
+    if recorded_sha is not None:
+        actual = sha256_file(float_path)
+        if recorded_sha != actual:
+            raise ModelError(
+                f"{int8_path}: calibrated from a float model with sha256 {recorded_sha[:12]} "
+                f"({recorded_id or 'unnamed'}, actor {int8_card.actor!r}), but {float_path} has sha256 {actual[:12]} "
+                f"({card.model_id}, actor {card.actor!r}); run `trainer calibrate` on this model's run"
+            )
+        return
+    same_head = np.array_equal(int8_card.basis, card.basis) and np.array_equal(int8_card.mean, card.mean)
+    if recorded_id != card.model_id or int8_card.actor != card.actor or not same_head:
+        raise ModelError(
+            f"{int8_path}: calibrated from {recorded_id or 'an unrecorded model'} (actor {int8_card.actor!r}), "
+            f"not from {float_path} ({card.model_id}, actor {card.actor!r}); run `trainer calibrate` on its run"
+        )
 
 
 def check_card(card: ModelCard, path: Path, expected_topology: str | None, expected_vertex_count: int | None):

@@ -1,5 +1,6 @@
 """Batch mode on real footage files: exactness against online mode, resume after a kill, atomic outputs."""
 
+import json
 import os
 import signal
 import subprocess
@@ -12,6 +13,7 @@ import numpy as np
 import pytest
 import zmq
 
+from common.ownership import LEDGER_NAME
 from formats.media import open_frames
 from formats.mesh import read_obj_sequence
 from formats.pointcache import read_npy, read_pc2, read_pc2_header
@@ -128,6 +130,15 @@ def test_bad_inputs_name_the_file(model, tmp_path):
     assert result[0].frames == 3 and read_pc2_header(tmp_path / "out" / "small.pc2")["sample_count"] == 3
 
 
+def checkpointed_frames(out: Path, name: str) -> int:
+    """Frames the batch's ledger says are safely on disk (0 before its first checkpoint)."""
+    try:
+        entry = json.loads((out / LEDGER_NAME).read_text())["outputs"][name]
+    except (FileNotFoundError, KeyError):
+        return 0
+    return entry["frames"] if entry["state"] == "partial" else 0
+
+
 def test_batch_resumes_after_kill(tiny_model, model, tmp_path):
     frames = face_like_frames(900, model.card.source_size, seed=3)
     video = write_video(tmp_path / "long.mp4", frames)
@@ -153,13 +164,12 @@ def test_batch_resumes_after_kill(tiny_model, model, tmp_path):
     env = {**os.environ, "PYTHONPATH": str(REPO)}
     process = subprocess.Popen(command, cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
     partial = out / "long.pc2.partial"
-    sample_bytes = model.card.vertex_count * 12
     deadline = time.monotonic() + 60
     killed_at = 0
     while time.monotonic() < deadline and process.poll() is None:
-        if partial.exists() and (partial.stat().st_size - 32) // sample_bytes >= 40:
+        if checkpointed_frames(out, "long") >= 40:  # a resume starts from the last checkpoint
             process.send_signal(signal.SIGKILL)
-            killed_at = (partial.stat().st_size - 32) // sample_bytes
+            killed_at = checkpointed_frames(out, "long")
             break
         time.sleep(0.005)
     process.wait(10)
@@ -169,7 +179,7 @@ def test_batch_resumes_after_kill(tiny_model, model, tmp_path):
     completed = subprocess.run(command, cwd=REPO, env=env, capture_output=True, text=True, timeout=120)
     assert completed.returncode == 0, completed.stderr
     assert "long.mp4: 900 frames" in completed.stdout
-    assert "resuming after frame" in completed.stderr, completed.stderr[-1000:]
+    assert f"resuming after frame {killed_at} of 900" in completed.stderr, completed.stderr[-1000:]
     pc2 = read_pc2(out / "long.pc2")
     assert len(pc2) == 900 and not partial.exists()
     reference = solve_inputs(model, [video], tmp_path / "reference", batch_size=4, formats=["pc2"], progress=False)

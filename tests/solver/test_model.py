@@ -4,6 +4,7 @@ import numpy as np
 import onnx
 import pytest
 
+from common.ownership import sha256_file
 from protocol.model_card import PREFIX
 from solver_node.model import ModelError, SessionTuning, SolverModel, physical_core_count, resolve_providers
 
@@ -78,7 +79,14 @@ def test_int8_model_must_match_the_fp32_card(tiny_model, tmp_path):
     other = edited_copy(tiny_model[0], tmp_path / "other_int8.onnx", {PREFIX + "topology_hash": "0123456789abcdef"})
     with pytest.raises(ModelError, match="other_int8.onnx: int8 model does not match"):
         SolverModel(tiny_model[0], int8_path=other)
-    same = edited_copy(tiny_model[0], tmp_path / "same_int8.onnx", {PREFIX + "quantization": "int8-qdq"})
+    unrecorded = edited_copy(tiny_model[0], tmp_path / "unrecorded_int8.onnx", {PREFIX + "quantization": "int8-qdq"})
+    with pytest.raises(ModelError, match="unrecorded_int8.onnx: calibrated from an unrecorded model"):
+        SolverModel(tiny_model[0], int8_path=unrecorded)  # same sizes, but nothing says which network it came from
+    same = edited_copy(
+        tiny_model[0],
+        tmp_path / "same_int8.onnx",
+        {PREFIX + "quantization": "int8-qdq", PREFIX + "extra.float_model_sha256": sha256_file(tiny_model[0])},
+    )
     model = SolverModel(tiny_model[0], int8_path=same)
     assert model.quantization == "int8-qdq" and model.run_path == same and model.path == tiny_model[0]
 

@@ -27,6 +27,7 @@ from onnxruntime.quantization import (
 )
 
 from common.atomic import atomic_path
+from common.ownership import sha256_file
 from formats.model_file import read_card
 from trainer.training.evaluate import run_onnx
 from trainer.training.metrics import rmse_mm
@@ -91,7 +92,13 @@ def quantize_model(float_path, out_path, calibration_images: np.ndarray, keep_ou
             card,
             quantization="int8-qdq",
             model_id=card.model_id + "-int8",
-            extra={**card.extra, "float_model_id": card.model_id, "calibration_frames": str(len(calibration_images))},
+            extra={
+                **card.extra,
+                "float_model_id": card.model_id,
+                # the solver runs an int8 model only beside the very float model it was calibrated from
+                "float_model_sha256": sha256_file(float_path),
+                "calibration_frames": str(len(calibration_images)),
+            },
         )
         del model.metadata_props[:]
         for key, value in card.to_metadata().items():
