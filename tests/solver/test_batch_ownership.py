@@ -18,8 +18,9 @@ from formats.pointcache import read_npy, read_pc2
 from solver_node.batch import solve_inputs
 from solver_node.model import ModelError, SolverModel
 from tests.solver.conftest import INPUT_HW, grid_mesh
-from tests.solver.helpers import face_like_frames, random_images, wait_until
+from tests.solver.helpers import face_like_frames, random_images
 from tests.solver.test_batch import checkpointed_frames, write_video
+from tests.waiting import wait_until
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -121,7 +122,7 @@ def test_second_writer_refused_other_model_refused_then_resume_equals_uninterrup
         stderr=subprocess.PIPE,
     )
     try:
-        assert wait_until(lambda: checkpointed_frames(out, "long") > 0 or first.poll() is not None, 60)
+        wait_until(lambda: checkpointed_frames(out, "long") > 0 or first.poll() is not None, 60, "the first checkpoint")
         first.send_signal(signal.SIGSTOP)  # paused, it still holds the folder's lock
         assert first.poll() is None, first.stderr.read().decode()[-800:]
         second = run(batch_command(tiny_model[0], video, out))
