@@ -4,13 +4,14 @@
     weights = solve.solve(vertices)                                 # (V, 3) -> (N,), each inside its range
     weights = solve.solve_many(frames)                              # (T, V, 3) -> (T, N), the same answers
 
-Each frame minimises  sum_v c_v |rest_v + sum_i w_i d_iv - x_v|^2 + lam |w|^2  subject to
+Each frame minimises  sum_v c_v |rest_v + sum_i w_i d_iv - x_v|^2 + sum_i lam_i w_i^2  subject to
 lo_i <= w_i <= hi_i: a box-constrained ridge least-squares problem. c_v are per-vertex weights (the
-animated mask times optional per-region factors), lam a small ridge (relative to the mean diagonal of
-the normal matrix) that keeps near-duplicate targets from trading large opposite weights. The normal
-matrix and the unconstrained solution operator are computed once; a frame costs one (N x 3V) product
-and, only when a weight leaves its range, a few N x N solves of a primal active-set method (exact for
-this strictly convex problem, not an approximation by clipping).
+animated mask times optional per-region factors), lam_i a small ridge (relative to each target's own
+squared norm, so it shrinks every target by the same small fraction) that keeps near-duplicate
+targets from trading large opposite weights. The normal matrix and the unconstrained solution
+operator are computed once; a frame costs one (N x 3V) product and, only when a weight leaves its
+range, a few N x N solves of a primal active-set method (exact for this strictly convex problem, not
+an approximation by clipping).
 
 One code path online (solver_node) and in batch, in the trainer's evaluation and the benchmarks.
 Must stay numpy-only (no torch, no scipy): the live nodes run it.
@@ -29,7 +30,7 @@ DEFAULT_REGULARIZATION = 1e-4
 class SolveSettings:
     """How weights are fitted; stored in the model card beside the rig so every node solves alike."""
 
-    regularization: float = DEFAULT_REGULARIZATION  # ridge, relative to the normal matrix's mean diagonal
+    regularization: float = DEFAULT_REGULARIZATION  # ridge, relative to each target's squared norm
     region_weights: dict[str, float] = field(default_factory=dict)  # region name -> factor on its vertices
 
     def to_dict(self) -> dict:
@@ -83,7 +84,9 @@ class RigSolve:
         a = deltas[:, self.vertices_used, :].reshape(count, -1)  # N x 3V'
         cw = np.repeat(c[self.vertices_used], 3)
         normal = (a * cw) @ a.T
-        self.ridge = float(regularization) * float(np.mean(np.diag(normal)))
+        # Each target's ridge is relative to its own squared norm, so a small target (a funnel) is shrunk
+        # by the same fraction as a large one (a jaw), about `regularization`, and a lone target not at all.
+        self.ridge = float(regularization) * np.diag(normal).copy()
         normal[np.diag_indices(count)] += self.ridge
         self.normal = normal
         # The factorisation: the Cholesky factor proves the system positive definite; its inverse gives the

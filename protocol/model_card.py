@@ -14,6 +14,8 @@ import numpy as np
 
 from common.errors import FacecapError
 from protocol.arrays import WIRE_DTYPES, wire_dtype_name
+from protocol.errors import ProtocolError
+from protocol.rig import Rig, rig_from_wire, rig_to_wire
 
 FORMAT_VERSION = 1
 PREFIX = "facecap."
@@ -49,6 +51,11 @@ class ModelCard:
     quantization: str = "fp32"  # "fp32" | "int8-qdq"
     format_version: int = FORMAT_VERSION
     extra: dict[str, str] = field(default_factory=dict)
+    # The blend-shape rig (optional; absent in models of actors without rig/): the targets as deltas from
+    # rest, and how the solver fits their weights (formats.rigsolve.SolveSettings as a dict).
+    rig: Rig | None = None
+    rig_deltas: np.ndarray | None = None  # N x V x 3 f32 cm, target minus rest, in rig order
+    rig_solve: dict = field(default_factory=dict)
 
     _ARRAYS = ("triangles", "rest", "mask", "basis", "mean", "coeff_mean", "coeff_cov")
     _FLOATS = ("confidence_threshold", "train_rmse_mm", "val_rmse_mm", "whitening_mean", "whitening_std")
@@ -73,6 +80,9 @@ class ModelCard:
             meta[PREFIX + name] = json.dumps(_array_to_json(getattr(self, name)))
         for key, value in self.extra.items():
             meta[PREFIX + "extra." + key] = value
+        if self.rig is not None:
+            meta[PREFIX + "rig"] = json.dumps({**rig_to_wire(self.rig), "solve": self.rig_solve})
+            meta[PREFIX + "rig_deltas"] = json.dumps(_array_to_json(np.asarray(self.rig_deltas, np.float32)))
         return meta
 
     @classmethod
@@ -129,6 +139,7 @@ class ModelCard:
             quantization=meta.get(PREFIX + "quantization", "fp32"),
             format_version=version,
             extra={k[len(PREFIX + "extra.") :]: v for k, v in meta.items() if k.startswith(PREFIX + "extra.")},
+            **_rig_from_metadata(meta, source),
             **arrays,
             **floats,
         )
@@ -151,11 +162,43 @@ class ModelCard:
                 raise ModelCardError(
                     f"{source}: metadata {PREFIX + name} has shape {getattr(self, name).shape}, expected {expected}"
                 )
+        if self.rig is not None:
+            n = len(self.rig.targets)
+            deltas = self.rig_deltas
+            if deltas is None or deltas.shape != (n, v, 3):
+                shape = None if deltas is None else deltas.shape
+                raise ModelCardError(
+                    f"{source}: metadata {PREFIX}rig_deltas has shape {shape}, expected ({n}, {v}, 3): one delta per "
+                    f"vertex for each of the {n} targets of {PREFIX}rig"
+                )
+            if not np.all(np.isfinite(deltas)):
+                target = self.rig.targets[int(np.flatnonzero(~np.isfinite(deltas).reshape(n, -1).all(axis=1))[0])]
+                raise ModelCardError(f"{source}: metadata {PREFIX}rig_deltas of target {target.name!r} is not finite")
         if self.triangles.size and int(self.triangles.max()) >= v:
             raise ModelCardError(
                 f"{source}: metadata {PREFIX}triangles indexes vertex {int(self.triangles.max())} "
                 f"but vertex_count is {v}"
             )
+
+
+def _rig_from_metadata(meta: dict[str, str], source: str) -> dict:
+    """The card's rig fields from metadata: none at all, or a rig that the wire rules accept."""
+    if PREFIX + "rig" not in meta:
+        return {}
+    key = PREFIX + "rig"
+    try:
+        obj = json.loads(meta[key])
+    except json.JSONDecodeError:
+        raise ModelCardError(f"{source}: metadata {key} is not JSON") from None
+    try:
+        rig = rig_from_wire(obj, "rig")
+    except ProtocolError as error:  # names the field: rig.targets.name for clashing names, and so on
+        raise ModelCardError(f"{source}: metadata {key}: {error}") from None
+    if PREFIX + "rig_deltas" not in meta:
+        raise ModelCardError(f"{source}: metadata {key} is present but {PREFIX}rig_deltas (the targets) is missing")
+    deltas = _array_from_json(meta[PREFIX + "rig_deltas"], source, PREFIX + "rig_deltas")
+    solve = obj.get("solve", {}) if isinstance(obj, dict) else {}
+    return {"rig": rig, "rig_deltas": deltas, "rig_solve": solve if isinstance(solve, dict) else {}}
 
 
 def _array_to_json(array) -> dict:

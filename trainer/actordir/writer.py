@@ -159,6 +159,12 @@ class ShotWriter:
             return _BackgroundEncoder(_CvVideo(video), path)
         return _BackgroundEncoder(_AvVideo(path, self.actor.fps, width, height), path)
 
+    def save_array(self, filename: str, array: np.ndarray) -> None:
+        """A per-shot .npy beside the vertices (rig_weights.npy: ACTOR_DIR.md); it lands with the shot or not at all."""
+        if self._closed or Path(filename).name != filename or not filename.endswith(".npy"):
+            raise ValueError(f"shot {self.name}: save_array takes a plain .npy name before close(), got {filename!r}")
+        np.save(self.dir / filename, np.asarray(array))
+
     def append(self, frame_bgr: np.ndarray, vertices: np.ndarray) -> None:
         """One frame: BGR (or gray) uint8 at the actor's source size, and its (V, 3) positions in cm."""
         if self._closed:

@@ -24,6 +24,7 @@ import numpy as np
 from tqdm import tqdm
 
 from formats.preprocess import Crop
+from formats.rig import write_rig
 from trainer.actordir import ActorWriter
 from trainer.synth.face import CONTROL_NAMES, FaceModel
 from trainer.synth.performance import (
@@ -33,6 +34,7 @@ from trainer.synth.performance import (
     generate_light_gain,
 )
 from trainer.synth.render import CameraRenderer, HeadPose
+from trainer.synth.rig import RIG_NOTE, synth_rig, true_weights
 
 KIND_SHARE = {"rom": 0.05, "facs": 0.05, "pangram": 0.30, "in_character": 0.60}
 VAL_KIND_SHARE = {"pangram": 1.0 / 3.0, "in_character": 2.0 / 3.0}
@@ -173,10 +175,13 @@ def synthesize_actor(
             codec=codec,
             overwrite=overwrite,
         ) as writer:
+            rig = synth_rig(face, name or out_dir.name or "synth")
+            write_rig(out_dir, rig, RIG_NOTE)
             for plan in plans:
                 controls, head, gain = shot_performance(plan, seed, fps)
                 bar.set_postfix_str(plan.name)
                 with writer.add_shot(plan.name, plan.kind, plan.split, notes=f"seed {seed}, shot {plan.index}") as shot:
+                    shot.save_array("rig_weights.npy", true_weights(rig, face.control_names, controls))
                     for t in range(plan.frames):
                         tic = time.perf_counter()
                         vertices = face.evaluate(controls[t])

@@ -22,6 +22,8 @@ from torch import nn
 
 from common.atomic import commit, fsync_file, partial_path
 from common.errors import FacecapError
+from formats.rig import ActorRig
+from formats.rigsolve import SolveSettings
 from protocol.model_card import ModelCard
 from protocol.topology import topology_hash
 from trainer.training.confidence import DEFINITION, calibrate_threshold, coefficient_stats
@@ -158,8 +160,24 @@ def _smooth_images(count: int, hw: tuple[int, int], rng: np.random.Generator) ->
     return fine.clamp(0, 255).to(torch.uint8).numpy()
 
 
+def rig_fields(rig: ActorRig | None, settings: SolveSettings | None = None) -> dict:
+    """The model card's rig fields for an actor's rig (none for an actor without one)."""
+    if rig is None:
+        return {}
+    return {"rig": rig.rig, "rig_deltas": rig.deltas, "rig_solve": (settings or SolveSettings()).to_dict()}
+
+
 def make_test_model(
-    path, template_mesh, input_hw=(60, 80), seed=0, *, actor="test", width=0.125, source_size=None, crop=None
+    path,
+    template_mesh,
+    input_hw=(60, 80),
+    seed=0,
+    *,
+    actor="test",
+    width=0.125,
+    source_size=None,
+    crop=None,
+    rig: ActorRig | None = None,
 ) -> ModelCard:
     """Export an untrained small network of the real architecture with a real PCA output layer.
 
@@ -216,6 +234,7 @@ def make_test_model(
         confidence_threshold=calibrate_threshold(val_coeffs, coeff_mean, coeff_cov),
         regions=regions,
         extra={"trained": "false"},
+        **rig_fields(rig),
     )
     return export_model(net, card, path)
 
@@ -270,6 +289,7 @@ def export_run(run_dir, actor_dir=None, out_path=None, log=print) -> ModelCard:
         train_rmse_mm=rmse_mm(train_vertices, train.vertices, animated),
         val_rmse_mm=rmse_mm(val_vertices, val.vertices, animated),
         extra={"preset": options.preset, "epochs": str(state["epoch"] + 1), "run": run_dir.name},
+        **rig_fields(actor.rig),
     )
     out_path = Path(out_path) if out_path else run_dir / "model.onnx"
     written = export_model(net, card, out_path)
