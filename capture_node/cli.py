@@ -21,6 +21,7 @@ import click
 from tqdm import tqdm
 from tqdm.contrib.logging import logging_redirect_tqdm
 
+from capture_node.control import start_control
 from capture_node.crop import check_against_source, crop_picture, resolve_crop
 from capture_node.node import (
     DEFAULT_LOSSLESS,
@@ -30,12 +31,16 @@ from capture_node.node import (
     CaptureError,
     CaptureNode,
 )
+from capture_node.set_cli import record_command, takes_command
 from capture_node.sources import SOURCE_SPEC_HELP, SourceError, open_source
+from capture_node.takes import DayTakes
 from capture_node.timing import TimecodeSettings, parse_rate
 from common.cli import CONTEXT, Command, Group, Size, config_option, log_options, setup_logging
 from formats.png import write_png
 from formats.take import TakeReader
 from protocol.curve import CurveServer
+from protocol.fields import check_token
+from protocol.sockets import CAPTURE_CONTROL_ENDPOINT
 
 log = logging.getLogger("capture_node")
 
@@ -108,6 +113,25 @@ def main():
     help=f"Also PUSH every frame in order for an offline solver, e.g. {DEFAULT_LOSSLESS}.",
 )
 @click.option("--take", type=click.Path(file_okay=False), default=None, help="Record a take into this new directory.")
+@click.option(
+    "--day-dir",
+    type=click.Path(file_okay=False),
+    default=None,
+    help="Run all day: record DAY_DIR/<slate>_<take>/ on command (--control, --osc-port) with a take log.",
+)
+@click.option(
+    "--control",
+    default=CAPTURE_CONTROL_ENDPOINT,
+    metavar="ENDPOINT",
+    help="Record control REP socket (req.record.*) with --day-dir ('' = off).",
+)
+@click.option("--subject", default=None, help="The actor this head-cam serves: hdr.subj of every frame.")
+@click.option(
+    "--min-free-mb",
+    type=click.IntRange(min=0),
+    default=256,
+    help="Refuse to start a take with less free disk space (MiB).",
+)
 @click.option("--raw/--no-raw", default=False, help="Record the raw source frames in the take too.")
 @click.option("--realtime/--fast", default=True, help="Play recordings at their frame rate, or as fast as possible.")
 @click.option(
@@ -172,6 +196,10 @@ def run_command(
     preview_width,
     lossless,
     take,
+    day_dir,
+    control,
+    subject,
+    min_free_mb,
     raw,
     realtime,
     frames,
@@ -204,6 +232,18 @@ def run_command(
         if not (curve_secret and curve_clients):
             raise click.UsageError("CURVE needs both --curve-secret and --curve-clients")
         curve = CurveServer.from_files(curve_secret, curve_clients)
+    if take and day_dir:
+        raise click.UsageError("--take records one take, --day-dir takes on command: give one of them")
+    if subject is not None:
+        try:
+            check_token(subject, "--subject")
+        except ValueError as error:
+            raise click.BadParameter(str(error), param_hint="--subject") from None
+    takes = None
+    if day_dir:
+        takes = DayTakes(
+            day_dir, subject, model=model, source=source, min_free_bytes=min_free_mb * 2**20, on_event=log.info
+        )
     config = CaptureConfig(
         source=source,
         realtime=realtime,
@@ -227,6 +267,8 @@ def run_command(
         drain_s=drain_s,
         segment_frames=segment_frames,
         curve=curve,
+        takes=takes,
+        subject=subject,
     )
     bar = tqdm(total=frames, unit="frame", dynamic_ncols=True, file=sys.stderr, mininterval=0.5) if progress else None
 
@@ -239,6 +281,11 @@ def run_command(
             )
 
     node = CaptureNode(config, on_event=log.info, on_frame=on_frame)
+    servers = []
+    if takes is not None and control:
+        servers.append(start_control(takes, control, curve=curve, subject=subject))
+        node.endpoints["control"] = servers[-1].endpoint
+        log.info("record control on %s (day directory %s)", servers[-1].endpoint, day_dir)
     stop = threading.Event()
 
     def request_stop(signum, _frame):
@@ -256,6 +303,8 @@ def run_command(
     except CaptureError as error:  # stopped part-way: the take is closed; report what was done, then exit 3
         counts, failure = error.counts, error
     finally:
+        for server in servers:
+            server.close()
         if bar is not None:
             final = node.counts
             bar.set_postfix_str(f"pub {final.published} rec {final.recorded} push {final.pushed}", refresh=False)
@@ -345,6 +394,9 @@ def list_sources_command():
     except ImportError:
         click.echo("(depthai not installed: OAK cameras not listed)")
 
+
+main.add_command(takes_command)
+main.add_command(record_command)
 
 if __name__ == "__main__":
     main()

@@ -15,6 +15,7 @@ from pathlib import Path
 from capture_node.crop import CropChoice, check_against_source, resolve_crop
 from capture_node.publish import LivePublisher, LosslessPusher, PreviewPublisher
 from capture_node.sources import ReconnectingSource, Source, SourceEvent, open_source
+from capture_node.takes import TakeLayout
 from capture_node.timing import FrameStamper, TimecodeSettings
 from common.errors import ExitCode, FacecapError
 from formats.preprocess import preprocess
@@ -67,6 +68,8 @@ class CaptureConfig:
     backoff_s: tuple[float, float] = (0.25, 8.0)
     max_source_failures: int | None = None
     curve: object = None  # protocol.curve.CurveServer: encrypt and authenticate every bound socket
+    takes: object = None  # capture_node.takes.DayTakes: record takes on command instead of one --take
+    subject: str | None = None  # the actor this head-cam serves (hdr.subj of every frame)
 
 
 @dataclass
@@ -106,7 +109,7 @@ class CaptureNode:
         self.on_frame = on_frame or (lambda counts: None)
         self.counts = CaptureCounts()
         self.stop_event = threading.Event()
-        self.stamper = FrameStamper(config.timecode)
+        self.stamper = FrameStamper(config.timecode, subject=config.subject)
         self.crop: CropChoice | None = None
         self.endpoints: dict[str, str] = {}
         self.ready = threading.Event()  # sockets bound (tests and launchers connect after this)
@@ -193,6 +196,10 @@ class CaptureNode:
                     )
                 image = preprocess(frame.image, crop, self.crop.out_hw)
                 header = self.stamper.stamp(frame.t_capture_ns, frame.t_wall_ns, frame.index)
+                if cfg.takes is not None:
+                    if cfg.takes.layout is None:
+                        cfg.takes.set_layout(self._take_layout(source, frame, header.stream))
+                    take_name = cfg.takes.recording_name
                 if cfg.take and self.take is None:
                     self.take = self._open_take(source, frame, header.stream)
                     take_name = self.take.name
@@ -202,6 +209,8 @@ class CaptureNode:
                 counts.captured += 1
                 if self.take is not None:
                     self.take.write(message, raw=frame.image if cfg.raw else None, source_index=frame.index)
+                if cfg.takes is not None:
+                    cfg.takes.write(message, raw=frame.image if cfg.raw else None, source_index=frame.index)
                 if pusher is not None:
                     pusher.offer(message)
                 if live is not None:
@@ -263,6 +272,27 @@ class CaptureNode:
         self.on_event(f"recording take {take.dir}")
         return take
 
+    def _take_layout(self, source: ReconnectingSource, first, stream: int):
+        """What every take of a day-directory run records (capture_node.takes)."""
+        cfg = self.config
+        if cfg.raw and first.image.dtype.itemsize != 1:
+            raise CaptureError(f"--raw records 8-bit frames; {source.source.spec} delivers {first.image.dtype}")
+        return TakeLayout(
+            crop=self.crop.crop.as_tuple(),
+            source_size=tuple(source.size),
+            fps=source.fps,
+            image_hw=self.crop.out_hw,
+            stream=stream,
+            raw_shape=first.image.shape if cfg.raw else None,
+            segment_frames=cfg.segment_frames,
+            meta={
+                "source": source.source.spec,
+                "crop_origin": self.crop.origin,
+                "timecode_mode": cfg.timecode.mode,
+                "timecode_rate": "{}/{}".format(*self.stamper.settings.rate),
+            },
+        )
+
     def _watch_take_queue(self, fps: float) -> None:
         """Warn (every 5 s at most) when the disk falls behind: frames are still kept, but in memory."""
         if self.take is None or self.take.queue_depth <= max(2 * fps, 30):
@@ -293,6 +323,11 @@ class CaptureNode:
 
     def _finish(self, pusher, failure: Exception | None) -> Exception | None:
         """Close the take first (drain to disk), then let the pusher deliver the backlog."""
+        if self.config.takes is not None:
+            try:
+                self.config.takes.close()
+            except TakeError as error:
+                failure = failure or error
         if self.take is not None:
             try:
                 self.take.close()

@@ -62,8 +62,9 @@ class TimecodeSettings:
 class FrameStamper:
     """Gives every frame of one capture stream its Header: seq +1 per frame, never reused in a run."""
 
-    def __init__(self, settings: TimecodeSettings | None = None, stream: int | None = None):
+    def __init__(self, settings: TimecodeSettings | None = None, stream: int | None = None, subject: str | None = None):
         self.settings = settings or TimecodeSettings()
+        self.subject = subject  # hdr.subj of every frame (several head-cams on one shoot)
         # A fresh random stream id per run lets a receiver tell a restart from a sequence gap.
         self.stream = stream if stream is not None else random.getrandbits(64)
         self.next_seq = 0
@@ -106,6 +107,7 @@ class FrameStamper:
             t_capture_ns=t_capture_ns,
             t_wall_ns=t_wall_ns,
             timecode=self.timecode(t_wall_ns, source_index),
+            subject=self.subject,
         )
         self.next_seq += 1
         return header

@@ -4,9 +4,10 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 
+# libltc11: SMPTE LTC decoding and encoding for capture-node --ltc (capture_node/ltc.py, through ctypes).
 # xvfb: an X display for the viewer window tests (glfw, pyglet on Mesa GLX) on machines without a screen.
 APT_PACKAGES=(libegl1 libegl-mesa0 libgl1 libgl1-mesa-dri libzmq3-dev cppzmq-dev libmsgpack-cxx-dev cmake g++ make
-              xvfb)
+              xvfb libltc11)
 missing=()
 for pkg in "${APT_PACKAGES[@]}"; do
     dpkg -s "$pkg" >/dev/null 2>&1 || missing+=("$pkg")

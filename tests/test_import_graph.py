@@ -30,7 +30,7 @@ THIRD_PARTY = {
 }
 NEVER_IN_NODES = {"torch"}  # the live nodes run on machines without it
 # Optional heavy dependencies a machine may lack: the only third-party imports allowed inside functions.
-LAZY_THIRD_PARTY = {"torch", "pxr", "depthai", "openvino", "ray", "bpy"}
+LAZY_THIRD_PARTY = {"torch", "pxr", "depthai", "openvino", "ray", "bpy", "sounddevice"}
 # Function-level imports of our own modules, each with its reason. Anything else goes at the top.
 LAZY_OWN = {
     # `trainer fit|eval|export|calibrate --help` starts without torch: these modules import it.
