@@ -31,6 +31,7 @@ from capture_node.node import (
     CaptureError,
     CaptureNode,
 )
+from capture_node.osc import DEFAULT_OSC_HOST, OscRemote
 from capture_node.set_cli import record_command, takes_command
 from capture_node.sources import SOURCE_SPEC_HELP, SourceError, open_source
 from capture_node.takes import DayTakes
@@ -125,6 +126,17 @@ def main():
     metavar="ENDPOINT",
     help="Record control REP socket (req.record.*) with --day-dir ('' = off).",
 )
+@click.option(
+    "--osc-port",
+    type=click.IntRange(0, 65535),
+    default=None,
+    help="With --day-dir: also take Live Link Face's OSC remote commands on this UDP port (0 = any free one).",
+)
+@click.option(
+    "--osc-host",
+    default=DEFAULT_OSC_HOST,
+    help="Address the OSC port binds to; OSC has no authentication, reach other machines through --control.",
+)
 @click.option("--subject", default=None, help="The actor this head-cam serves: hdr.subj of every frame.")
 @click.option(
     "--min-free-mb",
@@ -198,6 +210,8 @@ def run_command(
     take,
     day_dir,
     control,
+    osc_port,
+    osc_host,
     subject,
     min_free_mb,
     raw,
@@ -286,6 +300,18 @@ def run_command(
         servers.append(start_control(takes, control, curve=curve, subject=subject))
         node.endpoints["control"] = servers[-1].endpoint
         log.info("record control on %s (day directory %s)", servers[-1].endpoint, day_dir)
+    if takes is not None and osc_port is not None:
+        try:
+            servers.append(OscRemote(takes, osc_host, osc_port).start())
+        except OSError as error:
+            for server in servers:
+                server.close()
+            raise click.BadParameter(
+                f"cannot bind OSC {osc_host}:{osc_port}: {error}", param_hint="--osc-port"
+            ) from None
+        log.info("OSC remote on %s:%d", *servers[-1].address)
+    elif osc_port is not None:
+        raise click.UsageError("--osc-port drives takes of a --day-dir run; give --day-dir")
     stop = threading.Event()
 
     def request_stop(signum, _frame):
