@@ -23,6 +23,7 @@ from tqdm.contrib.logging import logging_redirect_tqdm
 
 from capture_node.control import start_control
 from capture_node.crop import check_against_source, crop_picture, resolve_crop
+from capture_node.ltc import LtcClock, LtcReader
 from capture_node.node import (
     DEFAULT_LOSSLESS,
     DEFAULT_PREVIEW,
@@ -155,9 +156,16 @@ def main():
 @click.option(
     "--timecode",
     "tc_mode",
-    type=click.Choice(["clock", "start"]),
+    type=click.Choice(["clock", "start", "ltc"]),
     default="clock",
-    help="SMPTE timecode from the host's clock (time of day), or from --tc-start.",
+    help="SMPTE timecode from the host's clock (time of day), from --tc-start, or from LTC (--ltc).",
+)
+@click.option(
+    "--ltc",
+    "ltc_input",
+    default=None,
+    metavar="WAV|audio:[DEVICE]",
+    help="LTC input for --timecode ltc: a WAV file (played in real time) or an audio input (docs/TIMECODE.md).",
 )
 @click.option("--tc-start", default=None, metavar="HH:MM:SS:FF", help="Start timecode (';' before FF = drop-frame).")
 @click.option(
@@ -218,6 +226,7 @@ def run_command(
     realtime,
     frames,
     tc_mode,
+    ltc_input,
     tc_start,
     tc_rate,
     drop_frame,
@@ -233,11 +242,20 @@ def run_command(
     """Capture: source -> preprocess -> take + solver + preview, logging frames captured/published/recorded."""
     setup_logging("capture", log_level, log_json)
     try:
+        rate = None if tc_rate == "source" else parse_rate(tc_rate)
+        ltc_clock = None
+        if tc_mode == "ltc" or ltc_input:
+            if not (tc_mode == "ltc" and ltc_input and rate) or tc_start:
+                raise click.UsageError(
+                    "LTC timecode needs --timecode ltc, --ltc INPUT and the code's --tc-rate (and no --tc-start)"
+                )
+            ltc_clock = LtcClock(rate, drop_frame)
         timecode = TimecodeSettings(
             mode="start" if tc_start else tc_mode,
             start=tc_start,
             drop_frame=drop_frame,
-            rate=None if tc_rate == "source" else parse_rate(tc_rate),
+            rate=rate,
+            ltc=ltc_clock,
         )
     except ValueError as error:  # ProtocolError is one: a malformed --tc-start or --tc-rate
         raise click.BadParameter(str(error)) from None
@@ -296,6 +314,8 @@ def run_command(
 
     node = CaptureNode(config, on_event=log.info, on_frame=on_frame)
     servers = []
+    if ltc_clock is not None:
+        servers.append(LtcReader(ltc_clock, ltc_input, on_event=log.info).start())
     if takes is not None and control:
         servers.append(start_control(takes, control, curve=curve, subject=subject))
         node.endpoints["control"] = servers[-1].endpoint

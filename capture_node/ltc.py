@@ -28,6 +28,7 @@ import numpy as np
 
 from common.errors import FacecapError
 from protocol import Timecode
+from protocol.errors import ProtocolError
 
 LIBRARY_NAMES = ("ltc", "libltc.so.11")
 LTC_TV_525_60, LTC_TV_625_50, LTC_TV_1125_60, LTC_TV_FILM_24 = range(4)
@@ -127,6 +128,7 @@ class LtcDecoder:
         self.drop_frame = drop_frame  # None: from the frames' drop-frame bit
         self._decoder = self.lib.ltc_decoder_create(int(round(samples_per_frame)), 64)
         self.position = 0  # samples written so far
+        self.invalid = 0  # frames whose code does not exist at the rate given
 
     def write(self, samples: np.ndarray) -> None:
         samples = np.ascontiguousarray(samples)
@@ -158,7 +160,11 @@ class LtcDecoder:
             self.lib.ltc_frame_to_time(ctypes.byref(stime), ctypes.addressof(frame), 0)
             drop = bool(bits[1] & 0x04) if self.drop_frame is None else self.drop_frame  # bit 10: drop-frame flag
             rate = self.rate or ((30000, 1001) if drop else (30, 1))
-            tc = Timecode(stime.hours, stime.mins, stime.secs, stime.frame, *rate, drop)
+            try:
+                tc = Timecode(stime.hours, stime.mins, stime.secs, stime.frame, *rate, drop)
+            except ProtocolError:  # a code that cannot exist at this rate (a garbled frame): not a frame
+                self.invalid += 1
+                continue
             found.append((tc, int(frame.off_start), int(frame.off_end)))
         return found
 
@@ -225,6 +231,9 @@ def encode_ltc(start: Timecode, frames: int, sample_rate: int = 48000, volume_db
             n = lib.ltc_encoder_copy_buffer(encoder, buffer)
             chunks.append(np.frombuffer(buffer, np.uint8, n).copy())
             lib.ltc_encoder_inc_timecode(encoder)
+        # A decoder sees a bit end at the next edge: close the last frame's last bit with one more edge.
+        last = chunks[-1][-1]
+        chunks.append(np.full(sample_rate // 1000, 255 - last, np.uint8))
     finally:
         lib.ltc_encoder_free(encoder)
     return np.concatenate(chunks)
@@ -287,8 +296,9 @@ class LtcClock:
         lock = self.lock
         if lock is None:
             return None
-        # The LTC frame ending at lock.t_ns was the code of the frame period that ended then.
-        count = lock.count + int((t_ns - lock.t_ns) * self.fps // 10**9)
+        # The LTC frame that ended at lock.t_ns carried the code of the period that ended then: the period
+        # running at t_ns is the next one, plus every whole period since.
+        count = lock.count + 1 + int((t_ns - lock.t_ns) * self.fps // 10**9)
         return Timecode.from_frame_count(count, *self.rate, self.drop_frame)
 
     def drift_ppm(self) -> float | None:
@@ -308,17 +318,23 @@ class LtcReader:
     anything else is a WAV file path. Runs on its own thread until close().
     """
 
-    def __init__(self, clock: LtcClock, source: str, chunk_s: float = 0.01, on_event=None):
+    def __init__(
+        self, clock: LtcClock, source: str, chunk_s: float = 0.01, on_event=None, report_every_s: float = 30.0
+    ):
         self.clock = clock
         self.source = source
         self.chunk_s = chunk_s
         self.on_event = on_event or (lambda text: None)
+        self.report_every_s = report_every_s
+        self._last_report_ns = 0
+        self._discontinuities = 0
         self.error: Exception | None = None
         self.frames = 0
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, name=f"ltc {source}", daemon=True)
 
     def start(self) -> "LtcReader":
+        library()  # a machine without libltc is told so at start, not on the thread
         if not self.source.startswith("audio:"):
             read_wav(self.source)  # a missing or wrong file is reported at start, not on the thread
         self._thread.start()
@@ -331,6 +347,22 @@ class LtcReader:
             behind = decoder.position - 1 - last
             self.clock.heard(tc, t_end_ns - int(behind * 1e9 / sample_rate))
             self.frames += 1
+            self._report(tc, t_end_ns)
+
+    def _report(self, tc: Timecode, now_ns: int) -> None:
+        """Say when the code locks, jumps, and every report_every_s how far it drifts from the host clock."""
+        if self.frames == 1:
+            self.on_event(f"LTC locked: {tc} from {self.source}")
+        elif self.clock.discontinuities != self._discontinuities:
+            self._discontinuities = self.clock.discontinuities
+            self.on_event(f"LTC jumped to {tc} (discontinuity {self._discontinuities}); re-locked")
+        elif now_ns - self._last_report_ns >= self.report_every_s * 1e9:
+            drift = self.clock.drift_ppm()
+            if drift is not None:
+                self.on_event(f"LTC {tc}: drift {drift:+.0f} ppm against the host clock ({self.frames} LTC frames)")
+        else:
+            return
+        self._last_report_ns = now_ns
 
     def _run(self) -> None:
         try:

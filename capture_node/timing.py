@@ -1,10 +1,13 @@
 """Frame stamping: sequence numbers, monotonic capture time and SMPTE timecode for each captured frame.
 
-Two timecode modes, chosen once per run:
+Three timecode modes, chosen once per run:
 - "clock": the time of day of the capture host's wall clock (what a slate or jam-synced box shows when the
   host is NTP/PTP-synced), counted in frames of the given rate;
 - "start": a given start timecode plus the source's own frame index (a file plays from its first frame
-  at the start timecode; a live camera counts frames as they arrive, so a dropped frame leaves a gap).
+  at the start timecode; a live camera counts frames as they arrive, so a dropped frame leaves a gap);
+- "ltc": the code a sync box sends as audio (capture_node.ltc.LtcClock, fed by an LtcReader), counted on
+  from the last LTC frame heard to each frame's capture time; the host clock's time of day until the first
+  LTC frame arrives.
 Must never touch a source, a socket or the disk; it only turns numbers into a protocol.Header.
 """
 
@@ -41,10 +44,13 @@ class TimecodeSettings:
     rate: tuple[int, int] | None = None  # None: the source's frame rate, known once it is open
     start: str | None = None  # "HH:MM:SS:FF" (";" before FF for drop-frame), mode "start" only
     drop_frame: bool = False
+    ltc: object = None  # capture_node.ltc.LtcClock, mode "ltc" only
 
     def __post_init__(self):
-        if self.mode not in ("clock", "start"):
-            raise ValueError(f"timecode mode {self.mode!r}: expected 'clock' or 'start'")
+        if self.mode not in ("clock", "start", "ltc"):
+            raise ValueError(f"timecode mode {self.mode!r}: expected 'clock', 'start' or 'ltc'")
+        if self.mode == "ltc" and (self.ltc is None or self.rate is None):
+            raise ValueError("timecode mode 'ltc' needs an LTC input and its rate (--ltc, --tc-rate)")
         if self.mode == "start" and not self.start:
             raise ValueError("timecode mode 'start' needs a start timecode such as 01:00:00:00")
         if self.start and ";" in self.start:
@@ -68,6 +74,7 @@ class FrameStamper:
         # A fresh random stream id per run lets a receiver tell a restart from a sequence gap.
         self.stream = stream if stream is not None else random.getrandbits(64)
         self.next_seq = 0
+        self.unlocked_frames = 0  # mode "ltc": frames stamped from the host clock before the code arrived
         self._start_count = 0
         if self.settings.rate is not None:
             self._resolved()
@@ -87,10 +94,15 @@ class FrameStamper:
     def last_seq(self) -> int:
         return max(self.next_seq - 1, 0)
 
-    def timecode(self, t_wall_ns: int, source_index: int) -> Timecode:
+    def timecode(self, t_wall_ns: int, source_index: int, t_capture_ns: int | None = None) -> Timecode:
         s = self.settings
         if s.rate is None:
             raise RuntimeError("timecode rate unknown: call use_source_rate(fps) once the source is open")
+        if s.mode == "ltc" and t_capture_ns is not None:
+            locked = s.ltc.timecode(t_capture_ns)
+            if locked is not None:
+                return locked
+            self.unlocked_frames += 1
         if s.mode == "start":
             return Timecode.from_frame_count(self._start_count + source_index, *s.rate, s.drop_frame)
         local = dt.datetime.fromtimestamp(t_wall_ns / 1e9).astimezone()
@@ -106,7 +118,7 @@ class FrameStamper:
             seq=self.next_seq,
             t_capture_ns=t_capture_ns,
             t_wall_ns=t_wall_ns,
-            timecode=self.timecode(t_wall_ns, source_index),
+            timecode=self.timecode(t_wall_ns, source_index, t_capture_ns),
             subject=self.subject,
         )
         self.next_seq += 1

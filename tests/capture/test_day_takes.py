@@ -18,7 +18,8 @@ from facecap.processes import Node
 from formats.preprocess import preprocess
 from formats.take import TakeReader
 from tests.capture.media import frame_image, write_video
-from tests.e2e.chain import wait_exit, wait_for_log, wait_until
+from tests.e2e.chain import wait_exit, wait_for_log
+from tests.waiting import wait_until
 
 SIZE = (64, 48)
 CROP = (8, 6, 48, 36)
@@ -26,7 +27,10 @@ HW = (24, 32)
 BIN = Path(sys.executable).parent
 
 
-def capture_node(tmp_path: Path, day: Path, frames: int = 900, extra=()) -> Node:
+START_TC = ("--timecode", "start", "--tc-start", "01:00:00:00")
+
+
+def capture_node(tmp_path: Path, day: Path, frames: int = 900, extra=(), timecode=START_TC) -> Node:
     video = tmp_path / "source.mkv"
     if not video.exists():
         write_video(video, frames=frames, size=SIZE)
@@ -47,10 +51,7 @@ def capture_node(tmp_path: Path, day: Path, frames: int = 900, extra=()) -> Node
         "",
         "--preview",
         "",
-        "--timecode",
-        "start",
-        "--tc-start",
-        "01:00:00:00",
+        *timecode,
         "--segment-frames",
         "8",
         "--min-free-mb",

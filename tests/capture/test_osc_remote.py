@@ -11,7 +11,8 @@ from capture_node.control import RecordClient
 from capture_node.takelog import read_day
 from formats.take import TakeReader
 from tests.capture.test_day_takes import capture_node, check_take, control_endpoint
-from tests.e2e.chain import wait_for_log, wait_until
+from tests.e2e.chain import wait_for_log
+from tests.waiting import wait_until
 
 
 class Replies:
