@@ -27,6 +27,7 @@ from onnxruntime.quantization import (
 )
 
 from common.atomic import atomic_path
+from common.ownership import sha256_file
 from formats.model_file import read_card
 from trainer.training.evaluate import run_onnx
 from trainer.training.metrics import rmse_mm
@@ -81,6 +82,10 @@ def quantize_model(float_path, out_path, calibration_images: np.ndarray, keep_ou
             FrameReader(calibration_images),
             quant_format=QuantFormat.QDQ,
             per_channel=True,
+            # 7-bit weights: without VNNI (AVX2, AVX-512F) the u8 x s8 kernels add pairs of products in int16 and
+            # saturate, which turned this network's output into noise on an AVX2-only AMD EPYC. A model is
+            # exported once and solved on whatever CPU the node lands on, so it must be safe on all of them.
+            reduce_range=True,
             activation_type=QuantType.QUInt8,
             weight_type=QuantType.QInt8,
             nodes_to_exclude=exclude,
@@ -91,7 +96,13 @@ def quantize_model(float_path, out_path, calibration_images: np.ndarray, keep_ou
             card,
             quantization="int8-qdq",
             model_id=card.model_id + "-int8",
-            extra={**card.extra, "float_model_id": card.model_id, "calibration_frames": str(len(calibration_images))},
+            extra={
+                **card.extra,
+                "float_model_id": card.model_id,
+                # the solver runs an int8 model only beside the very float model it was calibrated from
+                "float_model_sha256": sha256_file(float_path),
+                "calibration_frames": str(len(calibration_images)),
+            },
         )
         del model.metadata_props[:]
         for key, value in card.to_metadata().items():
