@@ -43,8 +43,10 @@ def test_each_target_is_its_control_alone_at_full_strength():
 
 
 def test_weights_of_linear_controls_are_recovered_from_ground_truth_vertices():
-    """Where the face is linear in a control, the rig solve gives back the control's value (to 0.01)."""
-    face = FaceModel(SEED)
+    """Where the face is linear in a control, the rig solve gives back the control's value (to 0.01).
+    The face without its non-linear detail (wrinkles and correctives make every control a little
+    non-linear), so that most controls are exactly linear."""
+    face = FaceModel(SEED, detail=False)
     rig = synth_rig(face)
     rest = face.rest_vertices
     solve = RigSolve(rig.deltas, rig.ranges, rest, vertex_weights(len(rest), face.template.mask))

@@ -301,8 +301,11 @@ def feature_height(x, y, z, ident: Identity):
 class FaceModel:
     """Synthetic face: `.template` (Mesh), `.control_names`, `.evaluate(weights) -> (V, 3) f32 cm`."""
 
-    def __init__(self, seed: int = 0):
+    def __init__(self, seed: int = 0, detail: bool = True):
+        """detail=False leaves out the non-linear detail (correctives, lip contact and roll, wrinkles):
+        the plain blendshape-and-rotation face, for comparisons and for tests of linear machinery."""
         self.seed = int(seed)
+        self.with_detail = bool(detail)
         self.identity = Identity.sample(self.seed)
         self.control_names = CONTROL_NAMES
         self._build_grid()
@@ -714,7 +717,8 @@ class FaceModel:
             raise ValueError("weights must be finite")
         pos = np.concatenate([self.grid_rest, self.shell_rest])
         pos = pos + np.tensordot(w[self._linear_index], self.linear_fields, axes=1)
-        pos = self.detail.apply(pos, w)  # correctives, lip contact and roll, wrinkles
+        if self.with_detail:
+            pos = self.detail.apply(pos, w)  # correctives, lip contact and roll, wrinkles
         if micro is not None:
             pos = pos + self.micro.displacement(micro)
         # Lids (rotations about each eye's centre keep them on the lid shell, off the eyeball).
@@ -745,7 +749,8 @@ class FaceModel:
         p[:, 0] = x_new + JAW_SIDE_SHIFT_CM * side * m
         p[:, 2] = z_new
         pos[moving] = p + self.hinge
-        pos = self.detail.contact(pos, w)  # pressed lips touch, whatever the fields and the jaw did
+        if self.with_detail:
+            pos = self.detail.contact(pos, w)  # pressed lips touch, whatever the fields and the jaw did
         return pos.astype(np.float32)
 
     def neutral_weights(self) -> np.ndarray:
