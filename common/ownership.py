@@ -394,11 +394,12 @@ def _pid_alive(pid: int) -> bool:
 
 
 class OutputLock:
-    """`with OutputLock(folder, "solver-node batch"):` — this process is the folder's only writer until the end."""
+    """`with OutputLock(folder, "solver-node batch"):` — this process is the folder's only writer until the end.
+    A command whose output is one file of a shared folder locks that file only: `lock_name=".NAME.lock"`."""
 
-    def __init__(self, directory, command: str):
+    def __init__(self, directory, command: str, lock_name: str = LOCK_NAME):
         self.directory = Path(directory)
-        self.path = self.directory / LOCK_NAME
+        self.path = self.directory / lock_name
         self.command = command
         self._fd: int | None = None
         self.took_over: dict | None = None  # the owner a dead process left behind, when we took its lock

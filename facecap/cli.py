@@ -18,7 +18,7 @@ from tqdm import tqdm
 
 from common.cli import CONTEXT, Command, Group, config_option, log_options, setup_logging
 from common.config import read_config
-from common.errors import FacecapError
+from common.errors import FacecapError, PeerUnavailable
 from facecap.demo import DemoOptions
 from facecap.demo import demo as run_demo
 from facecap.processes import Node, check_options, config_argv, stop_all
@@ -179,14 +179,29 @@ def keys(directory: Path, roles: tuple[str, ...]):
     metavar="NAME.key",
     help="CURVE: the solver's public key (secures --connect and --control).",
 )
+@click.option("--overwrite", is_flag=True, help="Replace an earlier recording in --out (once this one has frames).")
+@click.option("--append", is_flag=True, help="Add to an earlier recording in --out (the same model only).")
 @log_options
 @config_option()
 def record(
-    connect, control, out_dir, encoding, frames, idle_stop_s, curve_secret, curve_server_key, log_level, log_json
+    connect,
+    control,
+    out_dir,
+    encoding,
+    frames,
+    idle_stop_s,
+    curve_secret,
+    curve_server_key,
+    overwrite,
+    append,
+    log_level,
+    log_json,
 ):
     """Record a solver's vertex stream losslessly to a PC2 point cache (+ template OBJ and raw stream)."""
     setup_logging("recorder", log_level, log_json)
     curve = None
+    if overwrite and append:
+        raise click.UsageError("--overwrite and --append exclude each other")
     if curve_secret or curve_server_key:
         if not (curve_secret and curve_server_key):
             raise click.UsageError("CURVE needs both --curve-secret and --curve-server-key")
@@ -201,7 +216,11 @@ def record(
             idle_stop_s=idle_stop_s,
             curve=curve,
             progress=bar,
+            overwrite=overwrite,
+            append=append,
         )
+    if not result.frames_added:
+        raise PeerUnavailable(f"no frame arrived from {connect}; {out_dir} left as it was")
     click.echo(
         f"recorded {result.frames} frames to {result.cache_path} (gaps {result.sequence_gaps}, "
         f"restarts {result.restarts}, latency p50 {result.latency_ms_p50:.1f} ms p99 {result.latency_ms_p99:.1f} ms)"

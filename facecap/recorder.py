@@ -2,11 +2,15 @@
 opens (a PC2 point cache + the template OBJ) and what an engine replays (the raw .fcrec stream).
 
 It is a client like any engine: it learns the topology through describe and never touches the
-solver's files. A crash leaves `*.partial` files, never a cache that looks complete.
+solver's files. A crash leaves `*.partial` files, never a cache that looks complete; an earlier recording
+in the folder is never replaced without --overwrite (or added to without --append), and one folder has
+one recorder at a time (common.ownership.OutputLock).
 """
 
 import contextlib
 import json
+import logging
+import shutil
 import signal
 import threading
 import time
@@ -15,14 +19,17 @@ from pathlib import Path
 
 import numpy as np
 
-from common.atomic import atomic_write
-from common.errors import OutputError
+from common.atomic import atomic_write, commit, partial_path
+from common.errors import OutputConflict, OutputError, OutputExists
+from common.ownership import OutputLock
 from formats.mesh import Mesh, write_obj
 from formats.pointcache import PC2Writer
 from protocol import DescribeReply, VertexFrame
 from protocol.recording import RecordingWriter
 from protocol.sockets import ControlClient, ControlTimeout, Subscriber
 from protocol.vertices import decode_vertices
+
+log = logging.getLogger("facecap.recorder")
 
 
 class RecorderError(OutputError, OSError):
@@ -40,6 +47,7 @@ class RecorderResult:
     decode_errors: int
     latency_ms_p50: float
     latency_ms_p99: float
+    frames_added: int = 0  # by this run (less than `frames` when it appended to an earlier recording)
     source_seqs: list[int] = field(default_factory=list, repr=False)
 
 
@@ -57,6 +65,9 @@ def describe_solver(control: str, timeout_s: float, curve=None) -> DescribeReply
                     ) from None
 
 
+RECORDING_FILES = ("mesh.obj", "vertices.pc2", "stream.fcrec", "frames.json")
+
+
 def record_stream(
     connect: str,
     control: str,
@@ -69,38 +80,79 @@ def record_stream(
     curve=None,
     fps: float = 30.0,
     progress=None,
+    overwrite: bool = False,
+    append: bool = False,
 ) -> RecorderResult:
-    """Record until `frames` frames arrived, no data came for idle_stop_s after the first, or SIGINT/SIGTERM."""
+    """Record until `frames` frames arrived, no data came for idle_stop_s after the first, or SIGINT/SIGTERM.
+
+    An earlier recording in out_dir is refused unless `overwrite` (replace it) or `append` (add to it: same
+    model only). Everything is recorded under partial names and put in place at the end, so a run that
+    receives nothing, or fails, leaves an earlier recording as it was.
+    """
     out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    describe = describe_solver(control, describe_timeout_s, curve)
-    vertex_count = describe.rest.shape[0]
-    try:
-        write_obj(
-            out_dir / "mesh.obj",
-            Mesh(
-                vertices=describe.rest,
-                triangles=describe.triangles.astype(np.int32),
-                mask=describe.mask.astype(bool),
-                regions=dict(describe.regions),
-            ),
-            header=f"facecap recorder: template of model {describe.model_id} (cm)",
+    with OutputLock(out_dir, "facecap record"):
+        earlier = _earlier_recording(out_dir, overwrite, append)
+        describe = describe_solver(control, describe_timeout_s, curve)
+        if earlier is not None:
+            _check_same_model(out_dir, earlier, describe)
+        return _record(connect, out_dir, describe, earlier, encoding, frames, idle_stop_s, curve, fps, progress)
+
+
+def _earlier_recording(out_dir: Path, overwrite: bool, append: bool) -> dict | None:
+    """The index (frames.json) of the recording to append to; None to record afresh. Refuses to touch an
+    earlier recording that the command was not told what to do with."""
+    present = [n for n in RECORDING_FILES if (out_dir / n).exists() or partial_path(out_dir / n).exists()]
+    if not present:
+        if append:
+            log.info("%s: no earlier recording to append to; recording a new one", out_dir)
+        return None
+    if overwrite:
+        log.info("%s: replacing the earlier recording (%s) once this one has frames", out_dir, ", ".join(present))
+        return None
+    complete = all((out_dir / n).exists() for n in RECORDING_FILES)
+    if append and complete:
+        index_path = out_dir / "frames.json"
+        try:
+            index = json.loads(index_path.read_text(encoding="utf-8"))
+            index["frames"], index["source_seq"], index["model_id"]  # noqa: B018 (the fields appending needs)
+        except (ValueError, KeyError, TypeError, UnicodeDecodeError) as error:
+            raise RecorderError(f"{index_path}: unreadable recording index ({error}); cannot append") from None
+        return index
+    what = "an earlier recording" if complete else "an unfinished recording (a run that was stopped or failed)"
+    hint = "--overwrite to replace it" + (", --append to add to it" if complete else "")
+    raise OutputExists(f"{out_dir}: holds {what} ({', '.join(present)}); pass {hint}, or record into another folder")
+
+
+def _check_same_model(out_dir: Path, earlier: dict, describe: DescribeReply) -> None:
+    if (earlier.get("model_id"), earlier.get("topology_hash")) != (describe.model_id, describe.topology_hash):
+        raise OutputConflict(
+            f"{out_dir}: the earlier recording is of model {earlier.get('model_id')} (topology "
+            f"{earlier.get('topology_hash')}), the solver now runs {describe.model_id} (topology "
+            f"{describe.topology_hash}); one cache holds one model: pass --overwrite or record into another folder"
         )
-    except OSError as error:
-        raise RecorderError(
-            f"{out_dir / 'mesh.obj'}: cannot write the template ({error.strerror or error}); nothing recorded"
-        ) from None
+
+
+def _record(connect, out_dir: Path, describe, earlier, encoding, frames, idle_stop_s, curve, fps, progress):
+    vertex_count = describe.rest.shape[0]
     stop = {"now": False}
 
     def request_stop(*_):
         stop["now"] = True
 
+    cache_path, stream_path = out_dir / "vertices.pc2", out_dir / "stream.fcrec"
+    stream_partial = partial_path(stream_path)
+    if earlier is not None:  # append: continue copies, so the earlier files stay whole until the new ones are
+        shutil.copyfile(cache_path, partial_path(cache_path))
+        shutil.copyfile(stream_path, stream_partial)
+    else:
+        for leftover in (partial_path(cache_path), stream_partial):
+            leftover.unlink(missing_ok=True)
     # Signals can only be caught on the main thread; elsewhere the caller stops us through `frames`/idle.
     on_main = threading.current_thread() is threading.main_thread()
     previous = {sig: signal.signal(sig, request_stop) for sig in (signal.SIGINT, signal.SIGTERM)} if on_main else {}
     seqs, capture_ns, latency_ms = [], [], []
-    cache = PC2Writer(out_dir / "vertices.pc2", vertex_count, start_frame=0.0, sample_rate=1.0)
-    stream = RecordingWriter(out_dir / "stream.fcrec")
+    cache = PC2Writer(cache_path, vertex_count, start_frame=0.0, sample_rate=1.0, resume=earlier is not None)
+    stream = RecordingWriter(stream_partial)
     topic = f"verts/{encoding}"
     last_data_s = None
     finished = False
@@ -127,7 +179,7 @@ def record_stream(
                 except OSError as error:
                     raise RecorderError(
                         f"{out_dir}: cannot write frame {len(seqs)} ({error.strerror or error}); the {len(seqs)} "
-                        f"frames before it stay in vertices.pc2.partial and stream.fcrec"
+                        f"frames before it stay in vertices.pc2.partial and stream.fcrec.partial"
                     ) from None
                 seqs.append(message.source_seq)
                 capture_ns.append(message.header.t_capture_ns)
@@ -141,26 +193,42 @@ def record_stream(
             signal.signal(sig, handler)
         with contextlib.suppress(OSError):  # a full disk was already reported above
             stream.close()
-        # An empty or interrupted-by-error cache stays a .partial: it must never look like a take.
+        # An interrupted-by-error cache stays a .partial: it must never look like a take.
         if finished and seqs:
             cache.close()
+            commit(stream_partial, stream_path)
         else:
             with contextlib.suppress(OSError):
                 cache.abandon()
+            if finished:  # nothing arrived: an earlier recording stays exactly as it was
+                partial_path(cache_path).unlink(missing_ok=True)
+                stream_partial.unlink(missing_ok=True)
     index_path = out_dir / "frames.json"
+    added = len(seqs)
+    if earlier is not None:
+        seqs, capture_ns, latency_ms = (
+            list(earlier["source_seq"]) + seqs,
+            list(earlier.get("t_capture_ns", [])) + capture_ns,
+            list(earlier.get("latency_ms", [])) + latency_ms,
+        )
     lat = np.asarray(latency_ms) if latency_ms else np.asarray([np.nan])
+    counts = {k: int((earlier or {}).get(k, 0)) for k in ("sequence_gaps", "restarts", "decode_errors")}
     result = RecorderResult(
-        cache_path=str(out_dir / "vertices.pc2"),
-        stream_path=str(out_dir / "stream.fcrec"),
+        cache_path=str(cache_path),
+        stream_path=str(stream_path),
         index_path=str(index_path),
         frames=len(seqs),
-        sequence_gaps=stats.sequence_gaps,
-        restarts=stats.restarts,
-        decode_errors=stats.decode_errors,
+        sequence_gaps=counts["sequence_gaps"] + stats.sequence_gaps,
+        restarts=counts["restarts"] + stats.restarts,
+        decode_errors=counts["decode_errors"] + stats.decode_errors,
         latency_ms_p50=float(np.percentile(lat, 50)),
         latency_ms_p99=float(np.percentile(lat, 99)),
+        frames_added=added,
         source_seqs=seqs,
     )
+    if not added:
+        return result  # nothing arrived: nothing replaced, nothing added to
+    _write_template(out_dir, describe)
     with atomic_write(index_path, "w") as fh:
         json.dump(
             {
@@ -175,3 +243,22 @@ def record_stream(
             fh,
         )
     return result
+
+
+def _write_template(out_dir: Path, describe: DescribeReply) -> None:
+    try:
+        write_obj(
+            out_dir / "mesh.obj",
+            Mesh(
+                vertices=describe.rest,
+                triangles=describe.triangles.astype(np.int32),
+                mask=describe.mask.astype(bool),
+                regions=dict(describe.regions),
+            ),
+            header=f"facecap recorder: template of model {describe.model_id} (cm)",
+        )
+    except OSError as error:
+        raise RecorderError(
+            f"{out_dir / 'mesh.obj'}: cannot write the template ({error.strerror or error}); the frames are in "
+            f"vertices.pc2 and stream.fcrec"
+        ) from None

@@ -12,7 +12,9 @@ Commands:
     python -m protocol.recording info take.fcrec
 """
 
+import contextlib
 import os
+import shutil
 import struct
 import threading
 import time
@@ -24,8 +26,10 @@ from pathlib import Path
 import click
 from tqdm import tqdm
 
+from common.atomic import commit, partial_path
 from common.cli import CONTEXT, Command, Group, config_option, log_options, setup_logging
-from common.errors import FacecapError, OutputError
+from common.errors import FacecapError, OutputError, OutputExists, PeerUnavailable
+from common.ownership import OutputLock
 from protocol.curve import CurveClient
 from protocol.errors import ProtocolError
 from protocol.messages import MAX_MESSAGE_BYTES, decode, topic_of
@@ -278,6 +282,37 @@ def record(
     return written
 
 
+def record_file(receiver, out: str | Path, *, overwrite: bool = False, append: bool = False, **options) -> int:
+    """`record` into OUT as a command does: an existing OUT is refused unless `append` (add after its records)
+    or `overwrite`; the messages go to OUT.partial, which replaces OUT only once it holds something new, so a
+    run that receives nothing (or is stopped before the first message) leaves OUT as it was. Returns the
+    number of messages this run added."""
+    out = Path(out)
+    partial = partial_path(out)
+    with OutputLock(out.parent, "python -m protocol.recording record", lock_name=f".{out.name}.lock"):
+        if (out.exists() or partial.exists()) and not (overwrite or append):
+            what = "a recording" if out.exists() else "an unfinished recording"
+            raise OutputExists(
+                f"{out if out.exists() else partial}: already holds {what}; pass --append to add to it, "
+                f"--overwrite to replace it, or record into another file"
+            )
+        earlier = 0
+        partial.unlink(missing_ok=True)
+        if append and out.exists():
+            earlier = len(RecordingReader(out))
+            shutil.copyfile(out, partial)
+        try:
+            with contextlib.suppress(KeyboardInterrupt):  # Ctrl-C is how a recording without --seconds ends
+                record(receiver, partial, **options)
+        finally:
+            added = (len(RecordingReader(partial)) if partial.exists() else 0) - earlier
+            if added > 0:
+                commit(partial, out)
+            else:
+                partial.unlink(missing_ok=True)
+    return added
+
+
 def replay(
     path: str | Path, publisher, speed: float | None = 1.0, stop: threading.Event | None = None, progress: bool = False
 ) -> int:
@@ -325,6 +360,8 @@ def cli() -> None:
     "--topic", "topics", multiple=True, default=("verts/f32",), show_default=True, help="Topic to record (repeatable)."
 )
 @click.option("--seconds", type=click.FloatRange(min=0), default=None, help="Stop after this long (default: Ctrl-C).")
+@click.option("--append", is_flag=True, help="Add to an existing OUT (after its last whole record).")
+@click.option("--overwrite", is_flag=True, help="Replace an existing OUT (once this run has received something).")
 @click.option(
     "--curve-secret",
     type=click.Path(exists=True, dir_okay=False),
@@ -341,20 +378,24 @@ def cli() -> None:
 )
 @log_options
 @config_option()
-def record_command(out, connect, topics, seconds, curve_secret, curve_server_key, log_level, log_json) -> None:
-    """Record every message of TOPIC(s) from the --connect publisher into OUT (appends if OUT exists)."""
+def record_command(
+    out, connect, topics, seconds, append, overwrite, curve_secret, curve_server_key, log_level, log_json
+) -> None:
+    """Record every message of TOPIC(s) from the --connect publisher into OUT (an existing OUT needs --append
+    or --overwrite)."""
     setup_logging("recording", log_level, log_json)
     if bool(curve_secret) != bool(curve_server_key):
         raise click.UsageError("CURVE needs both --curve-secret and --curve-server-key")
+    if append and overwrite:
+        raise click.UsageError("--append and --overwrite exclude each other")
     curve = CurveClient.from_files(curve_secret, curve_server_key) if curve_secret else None
     with Subscriber(connect, topics, latest_only=False, curve=curve) as sub:
-        try:
-            count = record(sub, out, duration_s=seconds, progress=True)
-        except KeyboardInterrupt:
-            count = None
+        count = record_file(sub, out, overwrite=overwrite, append=append, duration_s=seconds, progress=True)
         stats = sub.stats
+    if not count:
+        raise PeerUnavailable(f"no message arrived from {connect}; {out} left as it was")
     click.echo(
-        f"{out}: {'' if count is None else f'{count} messages, '}gaps {stats.sequence_gaps}, "
+        f"{out}: {count} messages{' added' if append else ''}, gaps {stats.sequence_gaps}, "
         f"restarts {stats.restarts}, decode errors {stats.decode_errors}"
     )
 
