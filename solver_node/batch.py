@@ -25,12 +25,15 @@ from formats.mesh import Mesh, obj_sequence_paths, write_obj_sequence
 from formats.pointcache import NpyStreamWriter, PC2Writer, PointCacheError, read_npy, read_pc2, read_pc2_header
 from formats.preprocess import preprocess
 from formats.take import MANIFEST, TakeError, TakeReader
-from formats.usd import require_usd, usd_sample_count, write_usd
+from formats.usd import BlendShapes, require_usd, usd_sample_count, write_usd
+from formats.weights_csv import needs_rig_csv, write_livelink_csv, write_rig_csv
+from solver_node.filtering import FilterSettings
 from solver_node.model import SolverModel
+from solver_node.rig import RigOutput, parse_vertex_filter, parse_weight_filter, timecodes, vertex_filter
 
 log = logging.getLogger("solver_node.batch")
 
-FORMATS = ("pc2", "npy", "obj", "usd")
+FORMATS = ("pc2", "npy", "obj", "usd", "weights-csv")
 FLUSH_INTERVAL_S = 2.0  # how much solved work a kill can cost at most
 PREFETCH_BATCHES = 3
 NPY_COPY_FRAMES = 1024  # frames per chunk when the .npy is written from the finished PC2
@@ -89,6 +92,7 @@ class _Input:
                 )
             self.frame_count = self._take.frame_count
             self.fps = self._take.fps
+            self.start_timecode = self._take.read(0).header.timecode if self.frame_count else None
             self.crop = tuple(crop) if crop else tuple(self._take.crop)
         else:
             try:
@@ -97,6 +101,7 @@ class _Input:
                 raise BatchError(str(error)) from None
             self.frame_count = self._source.frame_count
             self.fps = self._source.fps
+            self.start_timecode = None
             self.crop = tuple(crop) if crop else tuple(model.card.crop)
             size = tuple(self._source.size)
             if crop is None and size != tuple(model.card.source_size):
@@ -174,8 +179,18 @@ def solve_inputs(
     restart: bool = False,
     crop=None,
     progress: bool = True,
+    rig: bool = True,
+    rig_filter: str = "default",
+    vertex_filter: str = "off",
 ) -> list[BatchResult]:
     out_dir = Path(out_dir)
+    vertex_settings = parse_vertex_filter(vertex_filter)
+    rig_output = RigOutput.from_card(model.card, parse_weight_filter(rig_filter)) if rig else None
+    if "weights-csv" in formats and rig_output is None:
+        raise BatchError(
+            f"{model.path}: --formats weights-csv needs the model's rig, but "
+            + ("--no-rig was given" if not rig else "this model has none (export it from an actor_dir with rig/)")
+        )
     out_dir.mkdir(parents=True, exist_ok=True)
     sources = [_Input(Path(p), model, crop) for p in inputs]
     names = [s.name for s in sources]
@@ -196,17 +211,29 @@ def solve_inputs(
     results = []
     for source in sources:
         try:
-            results.append(_solve_one(model, source, out_dir, batch_size, list(formats), restart, progress))
+            results.append(
+                _solve_one(
+                    model, source, out_dir, batch_size, list(formats), restart, progress, rig_output, vertex_settings
+                )
+            )
         finally:
             source.close()
     return results
 
 
 def _solve_one(
-    model, source: _Input, out_dir: Path, batch_size: int, formats: list[str], restart: bool, progress: bool
+    model,
+    source: _Input,
+    out_dir: Path,
+    batch_size: int,
+    formats: list[str],
+    restart: bool,
+    progress: bool,
+    rig_output: RigOutput | None = None,
+    vertex_settings: FilterSettings | None = None,
 ) -> BatchResult:
     pc2_path = out_dir / f"{source.name}.pc2"
-    outputs = _output_paths(out_dir, source.name, formats)
+    outputs = _output_paths(out_dir, source.name, formats, rig_output)
     result = BatchResult(source.path, source.frame_count, outputs)
     if not restart and all(_complete(p, source.frame_count) for p in outputs):
         log.info(
@@ -250,6 +277,7 @@ def _solve_one(
     )
     done = start
     last_flush = time.monotonic()
+    smooth = vertex_filter(model.card, vertex_settings) if vertex_settings is not None else None
     try:
         while True:
             item = batches.get()
@@ -261,6 +289,8 @@ def _solve_one(
             if first != done:
                 raise BatchError(f"{source.path}: internal order error, expected frame {done}, got {first}")
             vertices, _ = model.solve(images)
+            if smooth is not None:  # a resumed run starts the filter afresh at its first frame
+                vertices = np.stack([smooth(v, (first + i) / source.fps) for i, v in enumerate(vertices)])
             writer.append(vertices)
             done += len(images)
             bar.update(len(images))
@@ -284,7 +314,7 @@ def _solve_one(
     written = read_pc2_header(pc2_path)["sample_count"]
     if written != source.frame_count:
         raise BatchError(f"{pc2_path}: {written} samples after closing, expected {source.frame_count}")
-    _write_derived(model, pc2_path, out_dir, source.name, formats, source.fps)
+    _write_derived(model, pc2_path, out_dir, source.name, formats, source.fps, rig_output, source.start_timecode)
     if "pc2" not in formats:
         pc2_path.unlink()
     log.info("%s: %d frames -> %s", source.path, source.frame_count, ", ".join(map(str, outputs)))
@@ -303,22 +333,48 @@ def _complete(path: Path, frame_count: int) -> bool:
             return read_npy(path).shape[0] == frame_count
         if path.suffix == ".usdc":
             return usd_sample_count(path) == frame_count
+        if path.suffix == ".csv":
+            with open(path) as fh:
+                return sum(1 for _ in fh) == frame_count + 1
         return len(obj_sequence_paths(path)) == frame_count
     except (PointCacheError, OSError):
         return False
 
 
-def _output_paths(out_dir: Path, name: str, formats: list[str]) -> list[Path]:
+def _output_paths(out_dir: Path, name: str, formats: list[str], rig_output: RigOutput | None = None) -> list[Path]:
     paths = {
-        "pc2": out_dir / f"{name}.pc2",
-        "npy": out_dir / f"{name}.npy",
-        "obj": out_dir / f"{name}_obj",
-        "usd": out_dir / f"{name}.usdc",
+        "pc2": [out_dir / f"{name}.pc2"],
+        "npy": [out_dir / f"{name}.npy"],
+        "obj": [out_dir / f"{name}_obj"],
+        "usd": [out_dir / f"{name}.usdc"],
+        "weights-csv": [out_dir / f"{name}_weights.csv"],
     }
-    return [paths[f] for f in formats]
+    if rig_output is not None and needs_rig_csv(rig_output.rig):
+        paths["weights-csv"].append(out_dir / f"{name}_rig.csv")
+    return [p for f in formats for p in paths[f]]
 
 
-def _write_derived(model, pc2_path: Path, out_dir: Path, name: str, formats: list[str], fps: float) -> None:
+def _rig_weights(rig_output: RigOutput, vertices, fps: float) -> np.ndarray:
+    """(T, N) weights of the finished cache, solved a chunk at a time, filtered as online would."""
+    raw = np.concatenate(
+        [
+            rig_output.solve.solve_many(vertices[i : i + NPY_COPY_FRAMES])
+            for i in range(0, len(vertices), NPY_COPY_FRAMES)
+        ]
+    )
+    return rig_output.filter_many(raw, np.arange(len(raw)) / fps)
+
+
+def _write_derived(
+    model,
+    pc2_path: Path,
+    out_dir: Path,
+    name: str,
+    formats: list[str],
+    fps: float,
+    rig_output: RigOutput | None = None,
+    start_timecode=None,
+) -> None:
     """The .npy, OBJ sequence and USD, from the finished PC2 (memory-mapped, chunked: never the whole shot
     in RAM, except inside USD's own writer, whose size require_usd bounded)."""
     vertices = read_pc2(pc2_path)
@@ -335,13 +391,25 @@ def _write_derived(model, pc2_path: Path, out_dir: Path, name: str, formats: lis
     mesh = Mesh(card.rest, card.triangles.astype(np.int32), card.mask.astype(bool), dict(card.regions))
     if "obj" in formats:
         write_obj_sequence(out_dir / f"{name}_obj", vertices, mesh, overwrite=True)
+    weights = None
+    if rig_output is not None and ("weights-csv" in formats or "usd" in formats):
+        weights = _rig_weights(rig_output, vertices, fps)
+    if "weights-csv" in formats:
+        codes = timecodes(len(weights), fps, start_timecode)
+        write_livelink_csv(out_dir / f"{name}_weights.csv", rig_output.rig, weights, codes)
+        if needs_rig_csv(rig_output.rig):
+            write_rig_csv(out_dir / f"{name}_rig.csv", rig_output.rig, weights, codes)
     if "usd" in formats:
+        shapes = None
+        if weights is not None:
+            shapes = BlendShapes(rig_output.rig.names, card.rig_deltas, weights)
         write_usd(
             out_dir / f"{name}.usdc",
             vertices,
             mesh,
             fps,
             metadata={"model_id": card.model_id, "topology_hash": card.topology_hash, "actor": card.actor},
+            blend_shapes=shapes,
         )
 
 

@@ -21,8 +21,39 @@ from solver_node.batch import parse_formats, solve_inputs
 from solver_node.frames import parse_encodings
 from solver_node.model import PROVIDER_ORDER, SessionTuning, SolverModel, choose_int8_model
 from solver_node.online import OnlineConfig, OnlineSolver
+from solver_node.rig import parse_vertex_filter, parse_weight_filter
 
 log = logging.getLogger("solver_node")
+
+
+def _rig_options(function):
+    """The rig output's options, online and batch alike (solver_node.rig)."""
+    options = [
+        click.option(
+            "--rig/--no-rig",
+            "rig",
+            default=True,
+            help="Solve the model's blend-shape rig per frame (rig/weights online, weights-csv and USD in batch); "
+            "needs a model exported from an actor_dir with rig/.",
+        ),
+        click.option(
+            "--rig-filter",
+            default="default",
+            metavar="off|default|GROUP=HZ:BETA,...",
+            help="One Euro filter on the weights, per region group (eyes, mouth, rest): min cut-off Hz and beta, "
+            "e.g. eyes=4:1,mouth=2.5:0.6; default: the settings of solver_node.filtering.",
+        ),
+        click.option(
+            "--vertex-filter",
+            default="off",
+            metavar="off|default|GROUP=HZ:BETA,...",
+            help="The same filter on the vertices (f32/f16 frames and what the rig solves from); off by default: "
+            "per-frame solves are already stable.",
+        ),
+    ]
+    for option in reversed(options):
+        function = option(function)
+    return function
 
 
 def _common(function):
@@ -178,6 +209,7 @@ def main():
     metavar="NAME.key",
     help="CURVE: the capture node's public key (--connect's server).",
 )
+@_rig_options
 def online(
     model_path,
     int8_path,
@@ -200,9 +232,13 @@ def online(
     curve_secret,
     curve_clients,
     curve_server_key,
+    rig,
+    rig_filter,
+    vertex_filter,
 ):
-    """Solve the newest frame as it arrives and publish vertex frames; answer describe/stats/ping."""
+    """Solve the newest frame as it arrives and publish vertex frames (and rig weights); answer describe/stats/ping."""
     setup_logging("solver", log_level, log_json)
+    parse_weight_filter(rig_filter), parse_vertex_filter(vertex_filter)  # refuse a bad setting before the model loads
     try:
         encoding_list = parse_encodings(encodings)
     except ValueError as error:
@@ -221,6 +257,9 @@ def online(
         max_batch=max_batch,
         server_curve=server_curve,
         frames_curve=frames_curve,
+        rig=rig,
+        rig_filter=rig_filter,
+        vertex_filter=vertex_filter,
     )
     node = OnlineSolver(model, config)
     stop = threading.Event()
@@ -258,7 +297,9 @@ def online(
 @click.option(
     "--formats",
     default="pc2,npy",
-    help="Comma-separated outputs: pc2, npy, obj (OBJ sequence), usd (.usdc mesh cache; usd-core).",
+    help="Comma-separated outputs: pc2, npy, obj (OBJ sequence), usd (.usdc mesh cache, with the rig's blend "
+    "shapes when the model has one; usd-core), weights-csv (the rig's weights as a Live Link Face take CSV, "
+    "plus NAME_rig.csv under the rig's own names when they are not ARKit's).",
 )
 @click.option("--restart", is_flag=True, help="Ignore partial results of an interrupted run and start over.")
 @click.option(
@@ -269,6 +310,7 @@ def online(
     "(default: the model card's crop).",
 )
 @click.option("--progress/--no-progress", default=True, help="Show a progress bar per input.")
+@_rig_options
 def batch(
     model_path,
     int8_path,
@@ -286,9 +328,14 @@ def batch(
     restart,
     crop,
     progress,
+    rig,
+    rig_filter,
+    vertex_filter,
 ):
     """Solve every frame of videos, image sequences or recorded takes, in order, into point caches."""
     setup_logging("solver", log_level, log_json)
+    parse_weight_filter(rig_filter)
+    parse_vertex_filter(vertex_filter)
     try:
         format_list = parse_formats(formats)
     except ValueError as error:
@@ -309,6 +356,9 @@ def batch(
         restart=restart,
         crop=crop_rect,
         progress=progress,
+        rig=rig,
+        rig_filter=rig_filter,
+        vertex_filter=vertex_filter,
     )
     for result in results:
         click.echo(f"{result.source}: {result.frames} frames -> {', '.join(str(p) for p in result.outputs)}")

@@ -14,12 +14,13 @@ import logging
 import queue
 import threading
 import time
+from collections import deque
 from dataclasses import dataclass, field
 
 import numpy as np
 import zmq
 
-from protocol import DescribeReply, Frame, Header, Pong, Request, StatsReply
+from protocol import DescribeReply, Frame, Header, Pong, Request, RigWeights, StatsReply
 from protocol.curve import CurveClient, CurveServer
 from protocol.sockets import (
     CONTROL_ENDPOINT,
@@ -35,6 +36,7 @@ from protocol.sockets import (
 from solver_node.confidence import ConfidenceScorer
 from solver_node.frames import vertex_frames
 from solver_node.model import SolverModel
+from solver_node.rig import RigOutput, frame_time_s, parse_vertex_filter, parse_weight_filter, vertex_filter
 from solver_node.stats import NodeStats
 
 log = logging.getLogger("solver_node.online")
@@ -65,6 +67,10 @@ class OnlineConfig:
     # the frame socket when we connect to the capture node (a server config when --connect-bind).
     server_curve: CurveServer | None = None
     frames_curve: CurveClient | CurveServer | None = None
+    # The rig (when the model has one): rig/weights per solved frame, One Euro filtered per region group.
+    rig: bool = True
+    rig_filter: str = "default"  # solver_node.filtering.FilterSettings.parse: off | default | eyes=4:1,...
+    vertex_filter: str = "off"  # the same on vertices (f32/f16 frames); off: per-frame solves are stable
 
 
 class LatestSlot:
@@ -100,6 +106,10 @@ class OnlineSolver:
         self.card = model.card
         self.config = config
         self.scorer = ConfidenceScorer.from_card(self.card)
+        self.rig = RigOutput.from_card(self.card, parse_weight_filter(config.rig_filter)) if config.rig else None
+        self.vertex_filter_settings = parse_vertex_filter(config.vertex_filter)
+        self._vertex_filter = vertex_filter(self.card, self.vertex_filter_settings)
+        self._rig_ms: deque[float] = deque(maxlen=1000)  # the rig solve's share of solve_ms
         self.stats = NodeStats()
         self.stream_id = new_stream_id()
         self.seq = 0
@@ -319,11 +329,13 @@ class OnlineSolver:
         for i, frame in enumerate(batch):
             src = frame.header
             header = Header(self.stream_id, self.seq, src.t_capture_ns, src.t_wall_ns, src.timecode)
+            t_s = frame_time_s(src) if self.rig is not None or self._vertex_filter is not None else 0.0
+            solved = vertices[i] if self._vertex_filter is None else self._vertex_filter(vertices[i], t_s)
             t_publish_ns = time.monotonic_ns()
             outgoing += vertex_frames(
                 self.config.encodings,
                 header,
-                vertices[i],
+                solved,
                 coeffs[i],
                 solve_ns=solve_ns // len(batch),
                 t_publish_ns=t_publish_ns,
@@ -333,6 +345,8 @@ class OnlineSolver:
                 source_seq=src.seq,
                 confidence=float(confidence[i]),
             )
+            if self.rig is not None:
+                outgoing.append(self._rig_frame(header, solved, t_s, solve_ns // len(batch), src, confidence[i]))
             self.seq += 1
             gap_ns = t_publish_ns - src.t_capture_ns
             if 0 <= gap_ns < SAME_HOST_LATENCY_LIMIT_NS:
@@ -340,6 +354,23 @@ class OnlineSolver:
         self.stats.solved(len(batch), solve_ns / 1e6, e2e_ms, confidence.tolist(), len(outgoing))
         for message in outgoing:
             self._publisher.send(message)
+
+    def _rig_frame(self, header, vertices, t_s, solve_ns, src, confidence) -> RigWeights:
+        t0 = time.monotonic_ns()
+        weights = self.rig.weights(vertices, t_s)
+        rig_ns = time.monotonic_ns() - t0
+        self._rig_ms.append(rig_ns / 1e6)
+        return RigWeights(
+            header,
+            weights,
+            solve_ns=solve_ns + rig_ns,
+            t_publish_ns=time.monotonic_ns(),
+            model_id=self.card.model_id,
+            rig_hash=self.rig.rig.hash,
+            source_stream=src.stream,
+            source_seq=src.seq,
+            confidence=float(confidence),
+        )
 
     # --- control -----------------------------------------------------------------------------------
 
@@ -382,6 +413,9 @@ class OnlineSolver:
             )
         if self._publisher is not None:
             out["messages_sent"] = self._publisher.sent
+        if self.rig is not None:
+            rig_ms = list(self._rig_ms)
+            out["rig_solve_ms_p50"] = float(np.percentile(rig_ms, 50)) if rig_ms else float("nan")
         out.update(
             {
                 "node": self.node_name,
@@ -406,7 +440,10 @@ class OnlineSolver:
             "confidence_threshold": repr(c.confidence_threshold),
             "model_file": self.model.run_path.name,
             "mode": "lossless" if self.config.lossless else "latest",
+            "vertex_filter": self.vertex_filter_settings.text(),
         }
+        if self.rig is not None:
+            meta.update(self.rig.describe_meta())
         return DescribeReply(
             header,
             c.model_id,
@@ -421,6 +458,7 @@ class OnlineSolver:
             tuple(c.source_size),
             tuple(c.input_hw),
             dict(c.regions),
-            [f"verts/{e}" for e in self.config.encodings],
+            [f"verts/{e}" for e in self.config.encodings] + ([RigWeights.TOPIC] if self.rig is not None else []),
             meta,
+            self.rig.rig if self.rig is not None else None,
         )
