@@ -301,7 +301,12 @@ def online(
     "shapes when the model has one; usd-core), weights-csv (the rig's weights as a Live Link Face take CSV, "
     "plus NAME_rig.csv under the rig's own names when they are not ARKit's).",
 )
-@click.option("--restart", is_flag=True, help="Ignore partial results of an interrupted run and start over.")
+@click.option(
+    "--overwrite",
+    is_flag=True,
+    help="Replace earlier results in --out, also another model's or footage's (without it they are refused), "
+    "and ignore partial ones.",
+)
 @click.option(
     "--crop",
     default=None,
@@ -325,7 +330,7 @@ def batch(
     out_dir,
     batch_size,
     formats,
-    restart,
+    overwrite,
     crop,
     progress,
     rig,
@@ -353,7 +358,7 @@ def batch(
         Path(out_dir),
         batch_size=batch_size,
         formats=format_list,
-        restart=restart,
+        overwrite=overwrite,
         crop=crop_rect,
         progress=progress,
         rig=rig,

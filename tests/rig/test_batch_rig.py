@@ -8,12 +8,12 @@ from common.errors import OutputError
 from formats.model_file import read_card
 from formats.pointcache import read_pc2
 from formats.usd import read_usd_blend_shapes
-from formats.weights_csv import livelink_columns, read_weights_csv
+from formats.weights_csv import livelink_columns, read_weights_csv, write_livelink_csv
 from protocol.livelink import CURVES
 from solver_node.batch import BatchError, solve_inputs
 from solver_node.cli import main as solver_main
 from solver_node.model import SolverModel
-from solver_node.rig import RigOutput, parse_weight_filter
+from solver_node.rig import RigOutput, parse_weight_filter, timecodes
 
 
 @pytest.fixture(scope="module")
@@ -72,13 +72,15 @@ def test_usd_holds_the_blend_shapes_and_their_weights_at_the_footage_rate(solved
     np.testing.assert_allclose(weights, rig_values, atol=1e-5)
 
 
-def test_an_unwritable_weights_csv_path_is_refused_and_nothing_is_half_written(rig_model, video, tmp_path):
-    blocker = tmp_path / f"{video.stem}_weights.csv"
-    blocker.mkdir()  # a folder where the CSV must go
-    model = SolverModel(rig_model, provider="cpu")
-    with pytest.raises(OutputError, match=f"{blocker}: cannot write the weights CSV"):
-        solve_inputs(model, [video], tmp_path, batch_size=4, formats=["weights-csv"], progress=False)
-    assert not list(tmp_path.glob("*.partial*")) and blocker.is_dir() and not any(blocker.iterdir())
+def test_an_unwritable_weights_csv_path_is_refused_and_nothing_is_half_written(rig_model, tmp_path):
+    card = read_card(rig_model)
+    not_a_folder = tmp_path / "notes.txt"
+    not_a_folder.write_text("a file where a folder should be")
+    path = not_a_folder / "take_weights.csv"
+    weights = np.zeros((3, len(card.rig.targets)), np.float32)
+    with pytest.raises(OutputError, match=f"{path}: cannot write the weights CSV"):
+        write_livelink_csv(path, card.rig, weights, timecodes(3, 30.0))
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["notes.txt"]
 
 
 def test_weights_csv_needs_a_rig(rig_model, video, tmp_path):
