@@ -6,15 +6,13 @@
 
 Requests arrive on the server's own thread and go to capture_node.takes.DayTakes; every one gets a
 `record` reply, accepted or refused with the protocol's code, so a supervisor's tool always knows what
-the node is doing. Also the client side used by `capture-node record` and the viewer.
+the node is doing. The client side is protocol.record_client.RecordClient.
 Must never record or touch the disk itself; that is DayTakes' job.
 """
 
 from capture_node.takes import DayTakes, Outcome
 from protocol import RecordCircle, RecordReply, RecordStart, Request, Timecode
-from protocol.errors import ProtocolError
-from protocol.messages import ErrorReply
-from protocol.sockets import CAPTURE_CONTROL_ENDPOINT, ControlClient, ControlServer, RemoteError
+from protocol.sockets import CAPTURE_CONTROL_ENDPOINT, ControlServer
 
 
 def _timecode(text: str, rate: tuple[int, int] | None) -> Timecode | None:
@@ -47,6 +45,8 @@ def to_reply(server: ControlServer, takes: DayTakes, outcome: Outcome) -> Record
         circled=False if row is None else row.circled,
         description=None if row is None or not row.description else row.description,
         next_take=outcome.next_take,
+        disk_free_bytes=takes.disk_free_bytes(),
+        bytes_per_s=takes.bytes_per_s,
     )
 
 
@@ -78,44 +78,17 @@ def start_control(
     return server.start()
 
 
-class RecordClient:
-    """Record requests to one capture node; every call returns its RecordReply (accepted or refused)."""
-
-    def __init__(self, endpoint: str = CAPTURE_CONTROL_ENDPOINT, timeout_ms: int = 3000, curve=None, retries=0):
-        # record.start/stop are not idempotent: no automatic resend by default (PROTOCOL.md section 8).
-        self.client = ControlClient(endpoint, timeout_ms=timeout_ms, retries=retries, curve=curve)
-        self.endpoint = endpoint
-
-    def _ask(self, message) -> RecordReply:
-        reply = self.client.request(message)
-        if isinstance(reply, ErrorReply):
-            raise RemoteError(reply)
-        if not isinstance(reply, RecordReply):
-            raise ProtocolError("topic", f"{self.endpoint}: expected a 'record' reply, got {type(reply).__name__}")
-        return reply
-
-    def start(self, slate: str, take: int | None = None, description: str | None = None) -> RecordReply:
-        return self._ask(RecordStart(self.client.header(), slate, take, description))
-
-    def stop(self) -> RecordReply:
-        return self._ask(Request(self.client.header(), "record.stop"))
-
-    def state(self) -> RecordReply:
-        return self._ask(Request(self.client.header(), "record.state"))
-
-    def circle(self, slate: str, take: int, circled: bool = True) -> RecordReply:
-        return self._ask(RecordCircle(self.client.header(), slate, take, circled))
-
-    def close(self) -> None:
-        self.client.close()
-
-
 def reply_line(reply: RecordReply) -> str:
     """One line for the console: what happened and the take it concerns."""
     what = "ok" if reply.accepted else f"refused ({reply.code}): {reply.reason}"
     take = f"{reply.slate} take {reply.take} [{reply.directory}]" if reply.slate else "no take yet"
     tcs = f" {reply.tc_start or '-'} - {reply.tc_end or '-'}" if reply.slate else ""
+    disk = ""
+    if reply.disk_free_bytes is not None:
+        disk = f"; disk {reply.disk_free_bytes / 2**30:.1f} GiB free"
+        if reply.bytes_per_s:
+            disk += f", {reply.disk_free_bytes / reply.bytes_per_s / 60:.0f} min of takes left"
     return (
         f"{what}; {'REC' if reply.recording else 'stopped'}; {take}{tcs}, {reply.frames} frames"
-        f"{', circled' if reply.circled else ''}; next take {reply.next_take}"
+        f"{', circled' if reply.circled else ''}; next take {reply.next_take}{disk}"
     )

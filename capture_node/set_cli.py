@@ -15,11 +15,12 @@ from dataclasses import asdict
 
 import click
 
-from capture_node.control import RecordClient, reply_line
+from capture_node.control import reply_line
 from capture_node.takelog import CSV_NAME, format_table, read_day
 from common.cli import CONTEXT, Command, config_option
 from common.errors import FacecapError
 from protocol.curve import CurveClient
+from protocol.record_client import RecordClient
 from protocol.sockets import CAPTURE_CONTROL_ENDPOINT
 
 

@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from capture_node.takelog import TakeLog, TakeRow, take_dir_name
-from formats.take import TakeError, TakeWriter
+from formats.take import RECORD_HEADER_BYTES, TakeError, TakeWriter
 from protocol import Frame
 from protocol.fields import check_token
 from protocol.record import MAX_TAKE
@@ -125,6 +125,20 @@ class DayTakes:
             if current.first_tc is None:
                 current.first_tc = frame.header.timecode
             current.last_tc = frame.header.timecode
+
+    @property
+    def bytes_per_s(self) -> float | None:
+        """What a take writes per second: records (header + image, + raw) at the source's frame rate."""
+        lay = self.layout
+        if lay is None:
+            return None
+        per_frame = RECORD_HEADER_BYTES + int(np.prod(lay.image_hw))
+        if lay.raw_shape is not None:
+            per_frame += RECORD_HEADER_BYTES + int(np.prod(lay.raw_shape))
+        return per_frame * lay.fps
+
+    def disk_free_bytes(self) -> int:
+        return shutil.disk_usage(self.day_dir).free
 
     @property
     def frames(self) -> int:

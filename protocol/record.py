@@ -11,7 +11,7 @@ from dataclasses import dataclass
 from typing import ClassVar
 
 from protocol.errors import ProtocolError
-from protocol.fields import check_token, get, read_bool, read_int, read_str
+from protocol.fields import check_token, get, read_bool, read_float, read_int, read_str
 from protocol.header import Header
 from protocol.timecode import Timecode
 
@@ -88,6 +88,8 @@ class RecordReply:
     circled: bool = False
     description: str | None = None
     next_take: int = 1  # the take number this node proposes next for this slate
+    disk_free_bytes: int | None = None  # free space where takes are written; None = not reported
+    bytes_per_s: float | None = None  # what a take writes per second at the current frame rate; None = unknown
 
 
 def _take(obj, path, *, optional) -> int | None:
@@ -121,7 +123,7 @@ def circle_from_wire(header: Header, b: dict) -> RecordCircle:
 
 
 def reply_to_wire(m: RecordReply) -> dict:
-    return {
+    wire = {
         "accepted": m.accepted,
         "code": m.code,
         "reason": m.reason,
@@ -136,6 +138,12 @@ def reply_to_wire(m: RecordReply) -> dict:
         "description": m.description,
         "next_take": m.next_take,
     }
+    # Optional (readers that do not know them ignore them): only when the node measures them.
+    if m.disk_free_bytes is not None:
+        wire["disk_free"] = m.disk_free_bytes
+    if m.bytes_per_s is not None:
+        wire["bytes_per_s"] = float(m.bytes_per_s)
+    return wire
 
 
 def reply_from_wire(header: Header, b: dict) -> RecordReply:
@@ -164,4 +172,13 @@ def reply_from_wire(header: Header, b: dict) -> RecordReply:
         read_bool(b, "circled", "body"),
         read_str(b, "description", "body", optional=True, max_bytes=MAX_DESCRIPTION_BYTES),
         read_int(b, "next_take", "body", (1, MAX_TAKE)),
+        read_int(b, "disk_free", "body", (0, 2**63 - 1), optional=True, default=None),
+        _rate(b),
     )
+
+
+def _rate(b: dict) -> float | None:
+    value = read_float(b, "bytes_per_s", "body", optional=True)
+    if value is not None and not 0 <= value < 1e15:
+        raise ProtocolError("body.bytes_per_s", f"expected a non-negative number of bytes per second, got {value!r}")
+    return None if value is None else float(value)

@@ -21,9 +21,11 @@ from formats.mesh import read_obj
 from formats.png import write_png
 from formats.pointcache import PointCacheError
 from protocol.curve import CurveClient
+from protocol.fields import check_token
 from protocol.sockets import CONTROL_ENDPOINT, VERTS_ENDPOINT
 from viewer.client import StreamClient
 from viewer.live import LiveView, Reference, ViewToggles
+from viewer.rec import RecPanel
 from viewer.render import MeshRenderer
 from viewer.strip import read_cache, render_strip, sample_frames, write_turntable
 from viewer.window import run_window
@@ -76,6 +78,19 @@ def _parse_angles(_ctx, _param, value: str) -> tuple[float, ...]:
     type=click.Choice(["auto", "f32", "f16", "pca"]),
     default="auto",
     help="Vertex topic to subscribe to; auto picks from the solver's describe (f32 > f16 > pca).",
+)
+@click.option(
+    "--capture-control",
+    default=None,
+    metavar="ENDPOINT",
+    help="A capture node's record control (REP): REC panel with T start/stop and C circle (docs/ON_SET.md).",
+)
+@click.option("--slate", default="A", help="With --capture-control: the slate of takes started here.")
+@click.option(
+    "--disk-warn-min",
+    type=click.FloatRange(min=0),
+    default=20.0,
+    help="With --capture-control: warn when the capture disk holds fewer minutes of takes than this.",
 )
 @click.option("--size", type=PICTURE_SIZE, default="640x480", help="Mesh view size in pixels.")
 @click.option(
@@ -156,7 +171,7 @@ def _parse_angles(_ctx, _param, value: str) -> tuple[float, ...]:
     type=click.Path(exists=True, dir_okay=False),
     default=None,
     metavar="NAME.key",
-    help="CURVE: the capture node's public key (secures --preview).",
+    help="CURVE: the capture node's public key (secures --preview and --capture-control).",
 )
 @log_options
 @click.pass_context
@@ -169,6 +184,9 @@ def main(
     reference_offset,
     reference_start_tc,
     encoding,
+    capture_control,
+    slate,
+    disk_warn_min,
     size,
     window_backend,
     screenshot,
@@ -193,7 +211,7 @@ def main(
     """Live view of a solver's vertex stream, in a window or headless (--screenshot).
 
     Keys in the window: W wireframe, G ground-truth overlay, H heat map, R reset view, Q quit;
-    drag to orbit, scroll to zoom.
+    with --capture-control T starts/stops a take, C circles the last one; drag to orbit, scroll to zoom.
     """
     setup_logging("viewer", log_level, log_json)
     if ctx.invoked_subcommand is not None:
@@ -219,6 +237,13 @@ def main(
         curve=curve,
         preview_curve=preview_curve,
     )
+    rec = None
+    if capture_control:
+        try:
+            check_token(slate, "--slate")
+        except ValueError as error:
+            raise click.BadParameter(str(error), param_hint="--slate") from None
+        rec = RecPanel(capture_control, slate, curve=preview_curve, warn_minutes=disk_warn_min)
     try:
         if screenshot:
             toggles = ViewToggles(wireframe=wireframe, overlay=overlay, heat=heat)
@@ -235,6 +260,7 @@ def main(
                 yaw,
                 pitch,
                 _samples(msaa),
+                rec,
             )
             click.echo(f"wrote {screenshot}: {shown} frames shown, status {client.status()}, counts {client.counts}")
             if shown < frames:
@@ -257,6 +283,7 @@ def main(
             pitch_deg=pitch,
             samples=_samples(msaa),
             toggles=ViewToggles(wireframe=wireframe, overlay=overlay, heat=heat),
+            rec=rec,
         )
         if window_backend == "headless" and live.frames_shown < frames:
             raise FacecapError(
@@ -265,6 +292,8 @@ def main(
             )
     finally:
         client.close()
+        if rec is not None:
+            rec.close()
 
 
 def _samples(msaa: str) -> int | None:
@@ -300,6 +329,7 @@ def run_screenshot(
     yaw=0.0,
     pitch=0.0,
     samples=None,
+    rec=None,
 ) -> int:
     """Headless live view: tick until `frames` frames were shown or the timeout, then save the picture."""
     live = LiveView(
@@ -314,7 +344,10 @@ def run_screenshot(
         samples=samples,
     )
     live.toggles = toggles
+    live.rec = rec
     try:
+        if rec is not None:  # the picture shows the node's state, not "unreachable" before the first reply
+            rec.wait_replies(1, timeout_s)
         deadline = time.monotonic() + timeout_s
         picture = live.tick(timeout_ms=10)
         while live.frames_shown < frames and time.monotonic() < deadline:

@@ -22,6 +22,7 @@ from viewer.hud import (
     side_by_side,
     vertex_error_mm,
 )
+from viewer.rec import RecPanel, draw_rec_panel
 from viewer.render import MeshRenderer, OrbitView
 
 FPS_WINDOW_S = 1.0
@@ -103,6 +104,7 @@ class LiveView:
         self._mesh_cache: tuple | None = None  # (what was drawn, picture, HUD lines)
         self.mesh_error = ""
         self.window_picture: np.ndarray | None = None  # what a window showed last, when a frame or time limit ended it
+        self.rec: RecPanel | None = None  # a capture node's record state and keys (viewer.rec)
 
     # --- camera controls (the window maps mouse and keys onto these) ---------------------------------
 
@@ -169,6 +171,8 @@ class LiveView:
             mesh_rgb = cached.copy()
             info.extra = lines + info.extra
         draw_hud(mesh_rgb, info)
+        if self.rec is not None:
+            draw_rec_panel(mesh_rgb, self.rec.view())
         picture = mesh_rgb
         if self.show_preview:
             picture = side_by_side(mesh_rgb, self._preview_panel())

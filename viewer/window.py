@@ -97,6 +97,9 @@ def bind_controls(window, live: LiveView, keys=None) -> None:
         keys.Q: window.close,
         keys.ESCAPE: window.close,
     }
+    if live.rec is not None:  # the operator's record keys (viewer.rec)
+        actions[keys.T] = live.rec.toggle
+        actions[keys.C] = live.rec.circle_last
 
     def on_key(key, action, modifiers):
         if action == keys.ACTION_PRESS and key in actions:
@@ -121,6 +124,7 @@ def run_window(
     samples: int | None = None,
     max_frames: int | None = None,
     timeout_s: float | None = None,
+    rec=None,
 ) -> LiveView:
     """Run until the window closes, or max_frames mesh frames were shown / timeout_s passed (then the last
     picture as shown in the window is kept in live.window_picture)."""
@@ -141,6 +145,7 @@ def run_window(
         samples=samples,
     )
     live.toggles = toggles or ViewToggles()
+    live.rec = rec
     blitter = PictureBlitter(window.ctx)
     bind_controls(window, live)
     started = time.monotonic()

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from capture_node.control import RecordClient
+from protocol.record_client import RecordClient
 from capture_node.takelog import read_day
 from facecap.processes import Node
 from formats.preprocess import preprocess

@@ -5,7 +5,7 @@ stamps a take's frames with the code of a WAV it plays as a sync box would."""
 import numpy as np
 import pytest
 
-from capture_node.control import RecordClient
+from protocol.record_client import RecordClient
 from capture_node.ltc import LtcClock, LtcDecoder, LtcError, decode_wav, encode_ltc, read_wav, write_ltc_wav
 from capture_node.takelog import read_day
 from formats.take import TakeReader

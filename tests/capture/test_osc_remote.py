@@ -7,7 +7,7 @@ from pythonosc.dispatcher import Dispatcher
 from pythonosc.osc_server import ThreadingOSCUDPServer
 from pythonosc.udp_client import SimpleUDPClient
 
-from capture_node.control import RecordClient
+from protocol.record_client import RecordClient
 from capture_node.takelog import read_day
 from formats.take import TakeReader
 from tests.capture.test_day_takes import capture_node, check_take, control_endpoint

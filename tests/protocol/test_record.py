@@ -6,7 +6,7 @@ import dataclasses
 
 import pytest
 
-from protocol import RecordCircle, RecordReply, RecordStart, Timecode
+from protocol import Header, RecordCircle, RecordReply, RecordStart, Timecode, decode, encode
 from protocol.sockets import ControlClient, ControlServer, RemoteError
 
 
@@ -96,3 +96,16 @@ def test_a_node_without_record_control_says_unknown_request():
                 client.record_start("A012")
             with pytest.raises(RemoteError, match="unknown-request"):
                 client.record_state()
+
+
+def test_disk_space_fields_travel_and_are_optional():
+    """`disk_free` and `bytes_per_s` go out only when measured; a reply without them reads as unknown."""
+    header = Header(stream=1, seq=2, t_capture_ns=3, t_wall_ns=0, timecode=None)
+    base = RecordReply(header, True, "ok", "", False, next_take=4)
+    plain = decode(encode(base))
+    assert (plain.disk_free_bytes, plain.bytes_per_s) == (None, None)
+    assert b"disk_free" not in encode(base), "absent when not measured: the 1.1 golden vectors stay as they are"
+    measured = decode(encode(dataclasses.replace(base, disk_free_bytes=123 * 2**30, bytes_per_s=2.5e6)))
+    assert (measured.disk_free_bytes, measured.bytes_per_s) == (123 * 2**30, 2.5e6)
+    with pytest.raises(ValueError, match="body.bytes_per_s"):
+        decode(encode(dataclasses.replace(base, bytes_per_s=-1.0)))
