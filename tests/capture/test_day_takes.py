@@ -12,11 +12,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from protocol.record_client import RecordClient
 from capture_node.takelog import read_day
 from facecap.processes import Node
 from formats.preprocess import preprocess
 from formats.take import TakeReader
+from protocol.record_client import RecordClient
 from tests.capture.media import frame_image, write_video
 from tests.e2e.chain import wait_exit, wait_for_log
 from tests.waiting import wait_until

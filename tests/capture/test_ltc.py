@@ -5,11 +5,11 @@ stamps a take's frames with the code of a WAV it plays as a sync box would."""
 import numpy as np
 import pytest
 
-from protocol.record_client import RecordClient
 from capture_node.ltc import LtcClock, LtcDecoder, LtcError, decode_wav, encode_ltc, read_wav, write_ltc_wav
 from capture_node.takelog import read_day
 from formats.take import TakeReader
 from protocol import Timecode
+from protocol.record_client import RecordClient
 from tests.capture.test_day_takes import capture_node, control_endpoint
 from tests.waiting import wait_until
 

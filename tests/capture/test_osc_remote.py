@@ -7,9 +7,9 @@ from pythonosc.dispatcher import Dispatcher
 from pythonosc.osc_server import ThreadingOSCUDPServer
 from pythonosc.udp_client import SimpleUDPClient
 
-from protocol.record_client import RecordClient
 from capture_node.takelog import read_day
 from formats.take import TakeReader
+from protocol.record_client import RecordClient
 from tests.capture.test_day_takes import capture_node, check_take, control_endpoint
 from tests.e2e.chain import wait_for_log
 from tests.waiting import wait_until
