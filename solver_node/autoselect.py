@@ -28,6 +28,7 @@ import numpy as np
 import onnxruntime as ort
 
 from common.atomic import atomic_write
+from common.ownership import sha256_file
 from formats.model_file import check_frames_path, read_check_frames
 from solver_node import backends
 from solver_node.backends import ov
@@ -86,14 +87,6 @@ def cache_dir() -> Path:
     return Path(os.environ.get("FACECAP_CACHE_DIR") or Path.home() / ".cache" / "facecap")
 
 
-def file_sha256(path: Path) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
-
-
 def machine_fingerprint() -> dict:
     cpu = ""
     try:
@@ -116,8 +109,8 @@ def machine_fingerprint() -> dict:
 
 def cache_key(model_path: Path, int8_path: Path | None, batch_sizes, threads: int, wanted) -> str:
     parts = {
-        "model": file_sha256(model_path),
-        "int8": file_sha256(int8_path) if int8_path else "",
+        "model": sha256_file(model_path),
+        "int8": sha256_file(int8_path) if int8_path else "",
         "frames": check_frames_path(model_path).is_file(),
         "machine": machine_fingerprint(),
         "batches": sorted(int(b) for b in batch_sizes),
