@@ -4,13 +4,13 @@ with its own options: `python -m bench soak --minutes 10` (see `python -m bench 
 import importlib
 import sys
 
-BENCHES = ("protocol", "solver", "soak", "confidence")
+BENCHES = ("protocol", "solver", "soak", "confidence", "gpu")
 
 
 def main(argv: list[str]) -> int:
     if argv and argv[0] in BENCHES and any(a.startswith("-") for a in argv[1:]):
         return importlib.import_module(f"bench.{argv[0]}").main(argv[1:]) or 0
-    names = argv or list(BENCHES)
+    names = argv or [n for n in BENCHES if n != "gpu"]  # the GPU check runs only when asked for
     unknown = [n for n in names if n not in BENCHES]
     if unknown:
         print(f"unknown benchmark(s) {unknown}; choose from {list(BENCHES)}", file=sys.stderr)

@@ -2,18 +2,28 @@
 
 1. SGEMM peak: numpy float32 matmul GFLOP/s with all threads, measured now (the reference every other
    number is divided by, so a busy or throttled machine shows up as a lower peak rather than a lie).
-2. Bare onnxruntime session (solver_node.model.SolverModel, the node's own tuning) for the paper and
-   quick architectures x fp32 and static int8 QDQ x batch 1 and the best batch: frames/s, ms/frame,
-   GFLOP/s (2 x multiply-adds x frames/s) and the fraction of the SGEMM peak.
-3. The whole online node (frames in over a ZeroMQ socket, vertex frames out) at batch 1 against the
-   bare session's batch-1 rate: target >= 90%.
+2. Every backend x precision this machine runs (solver_node.backends.candidates: onnxruntime and OpenVINO,
+   fp32 / int8 QDQ / bf16 where the CPU has it) for the paper and quick architectures, at batch 1 and the
+   best of a few batch sizes: frames/s, ms/frame, GFLOP/s (2 x multiply-adds x frames/s), the fraction of
+   the SGEMM peak, and the RMSE against onnxruntime fp32 on check frames.
+3. `--provider auto --precision auto` (solver_node.autoselect, no cache) per preset x mode (online batch 1,
+   batch mode 16): what it chose, and its frames/s against the best forced choice of step 2 (target >= 95%).
+4. The whole online node (frames in over a ZeroMQ socket, vertex frames out) at batch 1 with the auto
+   choice against the best bare backend x precision of step 2 (target >= 90%), with a per-thread CPU
+   profile: receive + decode, solve + encode + send, the node's ZeroMQ I/O thread, the inference workers.
 Models are untrained networks of the real architectures exported by the trainer (the timing does not
-depend on the weights), int8 through the trainer's calibrate function. Bounded to a few minutes.
+depend on the weights), int8 through the trainer's calibrate function; their check frames are smooth
+synthetic pictures (an untrained network has no real frames), so the RMSE column checks the arithmetic of
+each backend, not a trained face. The export runs with torch; the measurements run in a child process
+without it (OpenVINO's and torch's thread pools in one process have crashed). Bounded to a few minutes.
 Options: `python -m bench solver --quick-only` (skip the paper network), `--seconds S` per measurement.
 """
 
 import argparse
+import json
 import os
+import subprocess
+import sys
 import tempfile
 import threading
 import time
@@ -24,10 +34,11 @@ import numpy as np
 import zmq
 
 from formats.mesh import Mesh
+from formats.model_file import read_check_frames, write_check_frames
 from protocol import Frame, Header, VertexFrame
-from protocol.model_card import ModelCard
 from protocol.sockets import Publisher, Subscriber
-from protocol.topology import topology_hash
+from solver_node import autoselect, backends
+from solver_node.backends import ov
 from solver_node.model import SessionTuning, SolverModel, physical_core_count
 from solver_node.online import OnlineConfig, OnlineSolver
 
@@ -35,6 +46,8 @@ PRESETS = {"paper": {"input_hw": (240, 320), "width": 1.0}, "quick": {"input_hw"
 BATCH_CANDIDATES = (4, 16, 32)
 VERTEX_GRID = (72, 70)  # 5040 vertices, the paper's ~5000
 CALIBRATION_FRAMES = 8  # speed does not depend on calibration quality
+CHECK_FRAMES = 16
+MODES = {"online": 1, "batch": 16}  # the batch size autoselect measures at in each mode (solver_node.cli)
 REFERENCE = "reference on this machine (issue 5): paper fp32 43.7 / 47 frames/s, int8 QDQ 160 / 181 (batch 1 / batched)"
 
 
@@ -60,55 +73,35 @@ def template_mesh():
     return Mesh(vertices.astype(np.float32), triangles.astype(np.int32))
 
 
+def _smooth_frames(rng, count: int, h: int, w: int) -> np.ndarray:
+    """Blurry random pictures: closer to camera frames than white noise, for calibration and the check."""
+    return np.stack(
+        [cv2.resize(rng.uniform(0, 255, (h // 8, w // 8)).astype(np.float32), (w, h)) for _ in range(count)]
+    ).astype(np.uint8)
+
+
 def export_models(directory: Path, presets, log) -> dict:
     """{preset: {"fp32": path, "int8": path, "macs": multiply-adds per frame}} via trainer export + calibrate."""
-    from trainer.training.export import export_model
-    from trainer.training.networks import COEFF_COUNT, ConvFaceNet, multiply_adds
+    from trainer.training.export import make_test_model
+    from trainer.training.networks import ConvFaceNet, multiply_adds
     from trainer.training.quantize import quantize_model
 
     mesh = template_mesh()
     vertex_count = len(mesh.vertices)
-    triangles = mesh.triangles.astype(np.uint32)
     models = {}
     for name in presets:
         spec = PRESETS[name]
         h, w = spec["input_hw"]
         started = time.perf_counter()
-        net = ConvFaceNet(vertex_count, (h, w), width=spec["width"])
-        net.set_whitening(127.5, 64.0)
-        # Untrained weights time exactly like trained ones. The card is a complete, valid one; its confidence
-        # statistics are neutral (identity covariance) because nothing here was trained.
-        card = ModelCard(
-            actor=f"bench-{name}",
-            model_id=f"bench-{name}-untrained",
-            crop=(0, 0, w * 4, h * 4),
-            source_size=(w * 4, h * 4),
-            input_hw=(h, w),
-            vertex_count=vertex_count,
-            topology_hash=topology_hash(vertex_count, triangles),
-            units="cm",
-            triangles=triangles,
-            rest=mesh.vertices,
-            mask=np.ones(vertex_count, np.uint8),
-            basis=np.zeros((COEFF_COUNT, 3 * vertex_count), np.float32),
-            mean=np.zeros(3 * vertex_count, np.float32),
-            coeff_mean=np.zeros(COEFF_COUNT, np.float32),
-            coeff_cov=np.eye(COEFF_COUNT, dtype=np.float32),
-            confidence_threshold=float("nan"),
-            extra={"trained": "false"},
-        )
+        # Untrained weights time exactly like trained ones; make_test_model gives the output layer a real PCA of
+        # face-like deformations and whitened coefficients, so the vertices (and the RMSE column) are face-sized.
         fp32 = directory / f"{name}.onnx"
-        export_model(net, card, fp32)
-        rng = np.random.default_rng(0)
-        images = np.stack(
-            [
-                cv2.resize(rng.uniform(0, 255, (h // 8, w // 8)).astype(np.float32), (w, h))
-                for _ in range(CALIBRATION_FRAMES)
-            ]
-        ).astype(np.uint8)
+        make_test_model(fp32, mesh, input_hw=(h, w), seed=0, actor=f"bench-{name}", width=spec["width"])
+        images = _smooth_frames(np.random.default_rng(0), CALIBRATION_FRAMES, h, w)
         int8 = quantize_model(fp32, directory / f"{name}_int8.onnx", images)
-        macs = multiply_adds(net)
-        models[name] = {"fp32": fp32, "int8": int8, "macs": macs}
+        write_check_frames(fp32, _smooth_frames(np.random.default_rng(1), CHECK_FRAMES, h, w))
+        macs = multiply_adds(ConvFaceNet(vertex_count, (h, w), width=spec["width"]))
+        models[name] = {"fp32": str(fp32), "int8": str(int8), "macs": macs}
         log(
             f"  exported {name}: {h}x{w}, width {spec['width']}, {macs / 1e9:.2f} G multiply-adds/frame, "
             f"{vertex_count} vertices ({time.perf_counter() - started:.0f} s incl. int8 calibration)"
@@ -116,29 +109,81 @@ def export_models(directory: Path, presets, log) -> dict:
     return models
 
 
-def bare_session_rows(models: dict, peak: float, seconds: float) -> list[dict]:
+def bare_rows(models: dict, peak: float, seconds: float, log) -> list[dict]:
+    """Every candidate backend x precision x batch: one row per (preset, backend, precision, batch)."""
     rows = []
     for preset, entry in models.items():
-        for precision in ("fp32", "int8"):
-            model = SolverModel(entry["fp32"], int8_path=entry["int8"] if precision == "int8" else None, provider="cpu")
+        reference = SolverModel(entry["fp32"], provider="cpu", precision="fp32")
+        frames = read_check_frames(entry["fp32"], reference.input_hw)
+        truth = reference.solve(frames)[0]
+        for provider, precision in backends.candidates(has_int8=True):
+            try:
+                model = SolverModel(
+                    entry["fp32"],
+                    provider=provider,
+                    precision=precision,
+                    int8_path=entry["int8"] if precision == "int8" else None,
+                )
+            except Exception as error:  # a candidate that cannot load here is a row saying why
+                log(f"  {preset} {provider}/{precision}: cannot load ({error})")
+                continue
+            error_mm = autoselect.rmse_mm(model.solve(frames)[0], truth)
             model.warm_up((1, *BATCH_CANDIDATES))
-            fps1 = model.frames_per_second(1, seconds)
-            batched = {b: model.frames_per_second(b, seconds * 0.6) for b in BATCH_CANDIDATES}
-            best = max(batched, key=batched.get)
-            for batch, fps in ((1, fps1), (best, batched[best])):
+            for batch in (1, *BATCH_CANDIDATES):
+                fps = model.frames_per_second(batch, seconds if batch == 1 else seconds * 0.6)
                 gflops = 2 * entry["macs"] * fps / 1e9
                 rows.append(
                     {
                         "preset": preset,
+                        "provider": provider,
                         "precision": precision,
                         "batch": batch,
                         "fps": fps,
                         "ms": 1000 / fps,
                         "gflops": gflops,
                         "peak": gflops / peak,
+                        "rmse_mm": error_mm,
+                        "agrees": precision == "fp32" or error_mm <= autoselect.AGREE_MM,
                     }
                 )
     return rows
+
+
+def best_forced(rows, preset: str, batch: int, agreeing: bool = True) -> dict:
+    pool = [r for r in rows if r["preset"] == preset and r["batch"] == batch and (r["agrees"] or not agreeing)]
+    return max(pool, key=lambda r: r["fps"])
+
+
+def auto_rows(models: dict, rows: list[dict]) -> list[dict]:
+    """autoselect's choice per preset x mode (measured afresh, no cache) against the table's best forced choice."""
+    out = []
+    for preset, entry in models.items():
+        for mode, batch in MODES.items():
+            started = time.perf_counter()
+            _, choice = autoselect.choose(entry["fp32"], batch_sizes=[batch], use_cache=False)
+            took = time.perf_counter() - started
+            chosen = next(
+                r
+                for r in rows
+                if (r["preset"], r["provider"], r["precision"], r["batch"])
+                == (preset, choice.provider, choice.precision, batch)
+            )
+            best = best_forced(rows, preset, batch)
+            out.append(
+                {
+                    "preset": preset,
+                    "mode": mode,
+                    "batch": batch,
+                    "choice": f"{choice.provider}/{choice.precision}",
+                    "fps": chosen["fps"],
+                    "rmse_mm": chosen["rmse_mm"],
+                    "best": f"{best['provider']}/{best['precision']}",
+                    "best_fps": best["fps"],
+                    "ratio": chosen["fps"] / best["fps"],
+                    "seconds": took,
+                }
+            )
+    return out
 
 
 def _threads_cpu_s(thread_ids) -> float:
@@ -154,14 +199,27 @@ def _threads_cpu_s(thread_ids) -> float:
     return total / ticks
 
 
-def online_node_fps(model_path, int8_path, seconds: float, rounds: int = 6, tuning=None) -> dict:
+def _thread_cpu_table() -> dict[str, tuple[str, float]]:
+    """{thread id: (name, CPU seconds so far)} for every thread of this process (Linux /proc)."""
+    ticks = os.sysconf("SC_CLK_TCK")
+    table = {}
+    for tid in os.listdir("/proc/self/task"):
+        try:
+            comm = Path(f"/proc/self/task/{tid}/comm").read_text().strip()
+            fields = Path(f"/proc/self/task/{tid}/stat").read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        table[tid] = (comm, (int(fields[11]) + int(fields[12])) / ticks)
+    return table
+
+
+def online_node_fps(model: SolverModel, seconds: float, rounds: int = 6) -> dict:
     """Node against bare session for one model, latest-only mode over TCP loopback, batch 1.
 
     Bare and node windows alternate; reported per side are the best window's frames/s (least disturbed
     throughput on a shared machine) and the median frame interval (robust to other processes preempting
     us, which shows up as a long tail, not as a shift of the median). The client keeps two frames in flight,
     so the node always has a fresh frame waiting while it solves and the client costs almost no CPU."""
-    model = SolverModel(model_path, int8_path=int8_path, provider="cpu", tuning=tuning)
     node_context = zmq.Context()
     node_context.socket(zmq.PUB).close()  # start the node context's I/O thread before listing threads
     before = set(os.listdir("/proc/self/task"))
@@ -192,10 +250,20 @@ def online_node_fps(model_path, int8_path, seconds: float, rounds: int = 6, tuni
         seq += 1
 
     cpu = {"node": [0.0, 0], "bare": [0.0, 0]}  # process CPU seconds, frames
+    node_threads = {str(t.native_id): t.name.removeprefix("solver-") for t in node._threads}
+    profile: dict[str, float] = {}  # node-window CPU seconds per role
+
+    def role(tid: str, comm: str) -> str | None:
+        if tid in client_threads:
+            return None
+        if tid in node_threads:
+            return node_threads[tid]
+        return "zmq-io" if comm.startswith("ZMQbg") else "workers"
 
     def node_window(window_s):
         send()
         send()
+        threads_start = _thread_cpu_table()
         cpu_start = time.process_time() - _threads_cpu_s(client_threads)
         intervals, started = [], time.perf_counter()
         last = started
@@ -207,6 +275,10 @@ def online_node_fps(model_path, int8_path, seconds: float, rounds: int = 6, tuni
                 send()
         cpu["node"][0] += time.process_time() - _threads_cpu_s(client_threads) - cpu_start
         cpu["node"][1] += len(intervals)
+        for tid, (comm, used) in _thread_cpu_table().items():
+            name = role(tid, comm)
+            if name is not None:
+                profile[name] = profile.get(name, 0.0) + used - threads_start.get(tid, (comm, 0.0))[1]
         while verts.recv(50) is not None:  # let the frames still in flight finish before the bare window
             pass
         return intervals
@@ -247,97 +319,128 @@ def online_node_fps(model_path, int8_path, seconds: float, rounds: int = 6, tuni
             "cpu_ms_per_frame": 1000 * cpu[side][0] / max(cpu[side][1], 1),
         }
 
-    return {"node": summary(node_windows, "node"), "bare": summary(bare_windows, "bare"), "stats": stats}
+    frames = max(cpu["node"][1], 1)
+    return {
+        "node": summary(node_windows, "node"),
+        "bare": summary(bare_windows, "bare"),
+        "stats": stats,
+        "profile_ms": {name: 1000 * used / frames for name, used in sorted(profile.items())},
+    }
+
+
+def cpu_line() -> str:
+    fingerprint = autoselect.machine_fingerprint()
+    flags = ov.cpu_flags()
+    shown = [
+        f for f in ("avx2", "avx512f", "avx512_vnni", "avx_vnni", "avx512_bf16", "amx_bf16", "amx_int8") if f in flags
+    ]
+    return (
+        f"CPU: {fingerprint['cpu']} ({physical_core_count()} cores for this process; {', '.join(shown) or 'no AVX'}); "
+        f"onnxruntime {fingerprint['onnxruntime']}, OpenVINO {fingerprint['openvino'] or 'not installed'}"
+    )
 
 
 def main(argv: list[str]) -> int:
     parser = argparse.ArgumentParser(prog="python -m bench solver", description=__doc__.splitlines()[0])
     parser.add_argument("--quick-only", action="store_true", help="skip the paper-size network")
     parser.add_argument("--seconds", type=float, default=2.0, help="seconds per measurement")
+    parser.add_argument("--models", type=Path, help=argparse.SUPPRESS)  # the child: measure models exported here
     args = parser.parse_args(argv)
-    presets = ["quick"] if args.quick_only else ["paper", "quick"]
     log = lambda text: print(text, flush=True)  # noqa: E731
+    if args.models is None:
+        presets = ["quick"] if args.quick_only else ["paper", "quick"]
+        with tempfile.TemporaryDirectory(prefix="bench-solver-") as tmp:
+            log(f"exporting untrained {' and '.join(presets)} networks through trainer export + calibrate ...")
+            models = export_models(Path(tmp), presets, log)
+            (Path(tmp) / "models.json").write_text(json.dumps(models))
+            child = [sys.executable, "-m", "bench", "solver", "--models", tmp, "--seconds", str(args.seconds)]
+            return subprocess.run(child, env={**os.environ, "FACECAP_CACHE_DIR": tmp}).returncode
+    return measure(json.loads((args.models / "models.json").read_text()), args.seconds, log)
 
+
+def measure(models: dict, seconds: float, log) -> int:
     t0 = time.perf_counter()
     load = os.getloadavg()[0]
     cores = physical_core_count()
+    busy = load > cores * 0.75
+    log(cpu_line())
     log(
         f"load average {load:.1f} on {cores} cores"
-        + (
-            " -- the machine is busy: every number below is shared with "
-            "other work (the peak too, so the fractions stay comparable)"
-            if load > cores * 0.75
-            else ""
-        )
+        + (" -- the machine is busy: every number below is shared with other work (the peak too)" if busy else "")
     )
-    with tempfile.TemporaryDirectory(prefix="bench-solver-") as tmp:
-        log(f"exporting untrained {' and '.join(presets)} networks through trainer export + calibrate ...")
-        models = export_models(Path(tmp), presets, log)
-        peak = sgemm_peak_gflops()
+    peak = sgemm_peak_gflops()
+    log(f"\nSGEMM peak now (numpy float32 matmul, all threads): {peak:.1f} GFLOP/s")
+
+    rows = bare_rows(models, peak, seconds, log)
+    log("\nbare backends (SolverModel, the node's own tuning), every backend x precision x batch")
+    log(
+        f"{'preset':<7}{'backend/precision':<20}{'batch':>6}{'frames/s':>10}{'ms/frame':>10}{'GFLOP/s':>9}"
+        f"{'of peak':>9}{'RMSE mm':>10}  vs fp32"
+    )
+    for r in rows:
         log(
-            f"\nSGEMM peak now (numpy float32 matmul, all threads; onnxruntime uses {physical_core_count()} "
-            f"intra-op threads): {peak:.1f} GFLOP/s"
+            f"{r['preset']:<7}{r['provider'] + '/' + r['precision']:<20}{r['batch']:>6}{r['fps']:>10.1f}"
+            f"{r['ms']:>10.2f}{r['gflops']:>9.1f}{r['peak']:>9.0%}{r['rmse_mm']:>10.4f}  "
+            f"{'ok' if r['agrees'] else 'over ' + str(autoselect.AGREE_MM) + ' mm'}"
         )
-        rows = bare_session_rows(models, peak, args.seconds)
-        log("\nbare onnxruntime session (SolverModel, CPU provider)")
-        log(f"{'preset':<7}{'prec':<6}{'batch':>6}{'frames/s':>10}{'ms/frame':>10}{'GFLOP/s':>9}{'of peak':>9}")
-        for r in rows:
-            log(
-                f"{r['preset']:<7}{r['precision']:<6}{r['batch']:>6}{r['fps']:>10.1f}{r['ms']:>10.2f}"
-                f"{r['gflops']:>9.1f}{r['peak']:>9.0%}"
+    log(f"({REFERENCE}; int8/bf16 'of peak' counts their ops against the float32 peak)")
+
+    log("\n--provider auto --precision auto (measured afresh, no cache) against the best forced choice above")
+    log(
+        f"{'preset':<7}{'mode':<8}{'batch':>6}  {'auto chose':<18}{'frames/s':>9}  {'best forced':<18}{'frames/s':>9}"
+        f"{'auto/best':>10}{'RMSE mm':>9}{'took s':>7}"
+    )
+    autos = auto_rows(models, rows)
+    for a in autos:
+        log(
+            f"{a['preset']:<7}{a['mode']:<8}{a['batch']:>6}  {a['choice']:<18}{a['fps']:>9.1f}  {a['best']:<18}"
+            f"{a['best_fps']:>9.1f}{a['ratio']:>10.0%}{a['rmse_mm']:>9.4f}{a['seconds']:>7.1f}"
+        )
+
+    log("\nonline node (frames in over TCP, f32 vertex frames out, latest-only, batch 1) with the auto choice,")
+    log("against the best bare backend x precision above and its own bare session (interleaved windows)")
+    log("  per-thread CPU ms per frame: receive = receive + decode + check; solve = solve + encode + send;")
+    log("  zmq-io = the node's ZeroMQ I/O thread; workers = the inference library's intra-op threads")
+    log(
+        f"{'preset':<7}{'threads':>8}  {'backend/precision':<20}{'node':>8}{'bare':>8}{'best':>8}{'node/best':>10}"
+        f"{'node/bare':>10}{'CPU n/b':>8}  profile (ms/frame)"
+    )
+    ratios = []
+    for preset, entry in models.items():
+        choice = next(a for a in autos if a["preset"] == preset and a["mode"] == "online")
+        provider, precision = choice["choice"].split("/")
+        best = best_forced(rows, preset, 1)
+        for threads in sorted({0, 1} if preset == "quick" else {0}):
+            model = SolverModel(
+                entry["fp32"],
+                provider=provider,
+                precision=precision,
+                int8_path=entry["int8"] if precision == "int8" else None,
+                tuning=SessionTuning(intra_op_threads=threads),
             )
-        log(f"({REFERENCE}; int8 'of peak' counts int8 ops against the float32 peak)")
-        log("\nsession tuning check, batch 1, frames/s (spin-waiting workers vs the default blocking ones)")
-        for preset, entry in models.items():
-            for precision in ("fp32", "int8"):
-                int8 = entry["int8"] if precision == "int8" else None
-                rates = {
-                    spin: SolverModel(
-                        entry["fp32"], int8_path=int8, provider="cpu", tuning=SessionTuning(spin=spin)
-                    ).frames_per_second(1, args.seconds / 2)
-                    for spin in (True, False)
-                }
-                log(f"  {preset:<6}{precision:<5} spin {rates[True]:7.1f}   no spin (default) {rates[False]:7.1f}")
-        log("\nonline node (frames in over TCP, f32 vertex frames out, latest-only) vs bare session, batch 1")
-        log(
-            "  best-window frames/s | frames/s from the median frame interval (robust to preemption) | process CPU ms "
-            "per frame (the node's threads and sockets; the client's threads are subtracted)"
-        )
-        log(
-            f"{'preset':<7}{'prec':<6}{'node':>8}{'bare':>8}{'ratio':>7}  |{'node':>8}{'bare':>8}{'ratio':>7}  |"
-            f"{'node':>7}{'bare':>7}{'ratio':>7}{'solve p50':>11}{'e2e p50':>10}{'skipped':>9}"
-        )
-        ratios = []
-        for preset, entry in models.items():
-            for precision in ("fp32", "int8"):
-                result = online_node_fps(entry["fp32"], entry["int8"] if precision == "int8" else None, args.seconds)
-                node, bare, stats = result["node"], result["bare"], result["stats"]
-                best_ratio = node["fps_best"] / bare["fps_best"]
-                median_ratio = node["fps_median_interval"] / bare["fps_median_interval"]
-                cpu_ratio = bare["cpu_ms_per_frame"] / node["cpu_ms_per_frame"]
-                ratios.append((best_ratio, median_ratio, cpu_ratio))
-                log(
-                    f"{preset:<7}{precision:<6}{node['fps_best']:>8.1f}{bare['fps_best']:>8.1f}{best_ratio:>7.0%}  |"
-                    f"{node['fps_median_interval']:>8.1f}{bare['fps_median_interval']:>8.1f}{median_ratio:>7.0%}  |"
-                    f"{node['cpu_ms_per_frame']:>7.1f}{bare['cpu_ms_per_frame']:>7.1f}{cpu_ratio:>7.0%}"
-                    f"{stats['solve_ms_p50']:>9.2f}ms{stats['e2e_latency_ms_p50']:>8.2f}ms{stats['frames_skipped']:>9}"
-                )
-        log(f"load average now {os.getloadavg()[0]:.1f}")
-        worst = [min(r[i] for r in ratios) for i in range(3)]
-        # On a machine shared with other work, wall-clock rates favour the node (it sleeps between frames and
-        # the scheduler rewards that); CPU time per frame is what bounds throughput on a dedicated machine.
-        judged = worst[2] if load > cores * 0.75 else min(worst[0], worst[2])
-        verdict = "meets" if judged >= 0.9 else "MISSES"
-        log(
-            f"\nonline node / bare session, worst case: {worst[0]:.0%} best-window frames/s, {worst[1]:.0%} "
-            f"median-interval, {worst[2]:.0%} CPU per frame -> {judged:.0%} ({verdict} the >= 90% target"
-            f"{'; judged on CPU per frame because the machine is busy' if load > cores * 0.75 else ''}); "
-            f"bench took {time.perf_counter() - t0:.0f} s"
-        )
+            result = online_node_fps(model, seconds)
+            node, bare = result["node"], result["bare"]
+            vs_best, vs_bare = node["fps_best"] / best["fps"], node["fps_best"] / bare["fps_best"]
+            cpu_ratio = bare["cpu_ms_per_frame"] / node["cpu_ms_per_frame"]
+            if threads == 0:
+                ratios.append((preset, vs_best, cpu_ratio))
+            profile = " ".join(f"{k} {v:.2f}" for k, v in result["profile_ms"].items())
+            log(
+                f"{preset:<7}{threads or cores:>8}  {choice['choice']:<20}{node['fps_best']:>8.1f}"
+                f"{bare['fps_best']:>8.1f}{best['fps']:>8.1f}{vs_best:>10.0%}{vs_bare:>10.0%}{cpu_ratio:>8.0%}"
+                f"  {profile}"
+            )
+    log(f"load average now {os.getloadavg()[0]:.1f}")
+    worst_auto = min(a["ratio"] for a in autos)
+    worst_node = min(r[1] for r in ratios)
+    log(
+        f"\nauto / best forced, worst row: {worst_auto:.0%} ({'meets' if worst_auto >= 0.95 else 'MISSES'} >= 95%); "
+        f"online node / best bare, worst row: {worst_node:.0%} ({'meets' if worst_node >= 0.9 else 'MISSES'} >= 90%; "
+        f"CPU per frame node vs its bare session: {', '.join(f'{p} {c:.0%}' for p, _, c in ratios)}); "
+        f"bench took {time.perf_counter() - t0:.0f} s"
+    )
     return 0
 
 
 if __name__ == "__main__":
-    import sys
-
     sys.exit(main(sys.argv[1:]))

@@ -44,6 +44,10 @@ LAZY_OWN = {
     ("bench/solver.py", "trainer.training.export"): "torch",
     ("bench/solver.py", "trainer.training.networks"): "torch",
     ("bench/solver.py", "trainer.training.quantize"): "torch",
+    # The GPU check exports its model and runs torch reference rows; `python -m bench gpu -h` starts without torch.
+    ("bench/gpu.py", "trainer.training.export"): "torch",
+    ("bench/gpu.py", "trainer.training.networks"): "torch",
+    ("bench/gpu.py", "trainer.training.quantize"): "torch",
     # `trainer fit` still exports and evaluates (a cycle in trainer.training; issue 11 item 4 removes it).
     ("trainer/training/train.py", "trainer.training.evaluate"): "fit -> export/eval cycle",
     ("trainer/training/train.py", "trainer.training.export"): "fit -> export/eval cycle",

@@ -133,9 +133,9 @@ class SessionTuning:
 
 
 def precisions_for(provider: str) -> tuple[str, ...]:
-    """Precisions onnxruntime runs on one provider: the file decides fp32 or int8 on the CPU; TensorRT's
-    engine is built in fp16; CUDA runs the fp32 graph (the QDQ file is a CPU format)."""
-    return {"tensorrt": ("fp16",), "cuda": ("fp32",), "cpu": ("fp32", "int8")}[provider]
+    """Precisions onnxruntime runs on one provider: the file decides fp32 or int8 on the CPU; TensorRT builds its
+    engine in fp16, with the QDQ file's int8 layers in int8; CUDA runs the fp32 graph (QDQ there is emulated)."""
+    return {"tensorrt": ("fp16", "int8"), "cuda": ("fp32",), "cpu": ("fp32", "int8")}[provider]
 
 
 class OrtBackend(Backend):
