@@ -19,6 +19,7 @@ from tqdm import tqdm
 from common.cli import CONTEXT, Command, Group, config_option, log_options, setup_logging
 from common.config import read_config
 from common.errors import FacecapError
+from common.logs import announce_ready
 from facecap.demo import DemoOptions
 from facecap.demo import demo as run_demo
 from facecap.processes import Node, check_options, config_argv, stop_all
@@ -35,6 +36,8 @@ ROLES = {  # config section -> node command
     "recorder": "facecap record",
 }
 KEY_ROLES = ("capture", "solver", "viewer", "recorder", "engine")
+ANNOUNCES_READY = {"solver", "recorder"}  # roles whose node logs a `ready` line (common.logs.announce_ready)
+READY_TIMEOUT_S = 180.0  # a solver loading a large model on a busy machine; a recorder waiting for it
 
 
 @click.group(cls=Group, context_settings=CONTEXT)
@@ -89,8 +92,9 @@ def run(shoot: Path, roles: tuple[str, ...], logs: Path, log_level: str, log_jso
 
     Every role's keys are checked against its node's options before anything starts; each node then gets
     its table as its own --config file (LOGS/ROLE.toml). A head-cam machine runs `--role capture`, the GPU
-    machine `--role solver`, the operator screen `--role viewer --role recorder`. Ctrl-C stops them
-    capture-first, so the take closes cleanly.
+    machine `--role solver`, the operator screen `--role viewer --role recorder`. The solver and the recorder
+    are waited for until they announce they are ready before the next role starts, so capture never sends
+    into a chain that is still starting. Ctrl-C stops them capture-first, so the take closes cleanly.
     """
     setup_logging("launcher", log_level, log_json)
     cfg = read_config(shoot)
@@ -108,11 +112,15 @@ def run(shoot: Path, roles: tuple[str, ...], logs: Path, log_level: str, log_jso
         check_options(ROLES[role], cfg[role], f"{shoot}: [{role}] ")
     nodes = []
     try:
-        for role in order:
+        for i, role in enumerate(order):
             argv = config_argv(ROLES[role], cfg[role], logs / f"{role}.toml", f"{shoot}: [{role}] ")
             nodes.append(Node(role, argv, logs / f"{role}.log").start())
             log.info("started %s: %s  (log %s)", role, " ".join(argv), logs / f"{role}.log")
-            time.sleep(0.5)
+            if role in ANNOUNCES_READY and i + 1 < len(order):
+                # The next role depends on this one: capture must not send frames before the solver
+                # serves and the recorder's subscription has reached it, or the first frames are lost.
+                ready = nodes[-1].wait_ready(READY_TIMEOUT_S)
+                log.info("%s ready: %s", role, " ".join(f"{k}={v}" for k, v in ready.items()))
         while all(n.running for n in nodes):
             time.sleep(0.5)
         ended = [n for n in nodes if not n.running]
@@ -201,6 +209,7 @@ def record(
             idle_stop_s=idle_stop_s,
             curve=curve,
             progress=bar,
+            on_ready=lambda: announce_ready(log, connect=connect),
         )
     click.echo(
         f"recorded {result.frames} frames to {result.cache_path} (gaps {result.sequence_gaps}, "

@@ -17,6 +17,8 @@ from pathlib import Path
 import click
 
 from common.config import resolve_table
+from common.errors import PeerUnavailable
+from common.logs import find_ready
 from formats.toml import write_toml
 
 # node command line -> its click command ("module:attribute"), loaded when first used: the nodes'
@@ -94,6 +96,10 @@ def config_argv(command: str, table: dict, config_path: Path, where: str) -> lis
     return [*_executable(command), "--config", str(config_path)]
 
 
+class NodeNotReady(PeerUnavailable):
+    """A node the launcher waits for exited or stayed silent before announcing that it serves."""
+
+
 @dataclass
 class Node:
     name: str
@@ -136,6 +142,27 @@ class Node:
                 self.process.kill()
                 self.process.wait()
         return self.process.returncode
+
+    def wait_ready(self, timeout_s: float = 120.0, poll_s: float = 0.05) -> dict[str, str]:
+        """Wait for the node's `ready` line (common.logs.announce_ready) and return its fields (the bound
+        endpoints). Raises NodeNotReady, with the log's tail, if the node exits first or timeout_s passes."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            try:
+                ready = find_ready(self.log_path.read_text(errors="replace"))
+            except OSError:
+                ready = None
+            if ready is not None:
+                return ready
+            if not self.running:
+                code = None if self.process is None else self.process.returncode
+                raise NodeNotReady(f"{self.name} exited ({code}) before it was ready; {self._log_pointer()}")
+            if time.monotonic() > deadline:
+                raise NodeNotReady(f"{self.name} not ready after {timeout_s:g} s; {self._log_pointer()}")
+            time.sleep(poll_s)
+
+    def _log_pointer(self) -> str:
+        return f"log {self.log_path}:\n{self.log_tail()}"
 
     def wait(self, timeout_s: float | None = None) -> int:
         return self.process.wait(timeout_s)

@@ -69,8 +69,13 @@ def record_stream(
     curve=None,
     fps: float = 30.0,
     progress=None,
+    on_ready=None,
 ) -> RecorderResult:
-    """Record until `frames` frames arrived, no data came for idle_stop_s after the first, or SIGINT/SIGTERM."""
+    """Record until `frames` frames arrived, no data came for idle_stop_s after the first, or SIGINT/SIGTERM.
+
+    `on_ready()` is called once, when the subscription has reached the solver (its first heartbeat or
+    frame arrived): from then on no frame the solver publishes is lost to the subscription handshake.
+    """
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     describe = describe_solver(control, describe_timeout_s, curve)
@@ -109,6 +114,9 @@ def record_stream(
             while not stop["now"] and (frames is None or len(seqs) < frames):
                 got = sub.recv_with_bytes(timeout_ms=200)
                 now_s = time.monotonic()
+                if on_ready is not None and (got is not None or sub.stats.heartbeats):
+                    on_ready()
+                    on_ready = None
                 if got is None:
                     if idle_stop_s is not None and last_data_s is not None and now_s - last_data_s > idle_stop_s:
                         break

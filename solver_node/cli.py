@@ -14,6 +14,7 @@ import click
 
 from common.cli import CONTEXT, Command, Group, config_option, log_options, setup_logging
 from common.errors import FacecapError
+from common.logs import announce_ready
 from formats.preprocess import Crop, PreprocessError
 from protocol.curve import CurveClient, CurveServer
 from protocol.sockets import CONTROL_ENDPOINT, FRAMES_ENDPOINT, VERTS_ENDPOINT
@@ -227,7 +228,7 @@ def online(
     for signum in (signal.SIGINT, signal.SIGTERM):
         signal.signal(signum, lambda *_: stop.set())
     node.start()
-    log.info("publishing %s, control %s", node.endpoints["publish"], node.endpoints["control"])
+    announce_ready(log, **node.endpoints)  # bound endpoints (port 0 resolved) for launchers and tests
     clean = node.wait(stop)
     snapshot = node.stats_dict()
     log.info(

@@ -19,6 +19,7 @@ from capture_node.sources import (
     open_source,
 )
 from tests.capture.media import frame_image, write_actor, write_images, write_video
+from tests.waiting import wait_until
 
 SIZE = (160, 120)
 
@@ -216,8 +217,9 @@ def test_live_sources_are_read_on_a_grabber_thread_that_keeps_every_frame(tmp_pa
     video = write_video(tmp_path / "a.mkv", frames=8, size=SIZE)
     source = GrabberSource(CameraSource(str(video))).open()
     try:
-        time.sleep(0.5)  # a busy capture loop: the camera keeps delivering meanwhile
-        assert source.backlog == 9  # all 8 frames already pulled, then the stream ending as a failure
+        # a busy capture loop that reads nothing: the camera keeps delivering meanwhile, all 8 frames are
+        # pulled, then the stream's end as a failure
+        wait_until(lambda: source.backlog == 9, 10, what="the grabber to hold all 8 frames and the end")
         assert [source.read().index for _ in range(8)] == list(range(8))
         with pytest.raises(SourceError, match="stopped delivering"):
             source.read()

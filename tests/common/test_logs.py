@@ -8,7 +8,7 @@ from click.testing import CliRunner
 from tqdm.contrib.logging import logging_redirect_tqdm
 
 from capture_node.cli import main as capture_main
-from common.logs import setup_logging
+from common.logs import announce_ready, find_ready, setup_logging
 from tests.capture.media import write_video
 
 LINE = re.compile(r"^\d{4}-\d\d-\d\d \d\d:\d\d:\d\d\.\d{3} (DEBUG|INFO|WARNING|ERROR) (\w+): (.+)$")
@@ -41,4 +41,18 @@ def test_a_real_capture_run_logs_json_lines_with_its_node_name(tmp_path):
     text = CliRunner().invoke(capture_main, args)
     logged = [LINE.match(line) for line in text.stderr.splitlines() if not line.startswith("{")]
     assert logged and all(m and m.group(2) == "capture" for m in logged), text.stderr
+    logging.getLogger().handlers.clear()
+
+
+def test_the_ready_line_reads_back_from_text_and_json_logs(capsys):
+    endpoints = {"publish": "tcp://127.0.0.1:40123", "control": "ipc:///tmp/x/control"}
+    for json_lines in (False, True):
+        setup_logging("solver", "info", json_lines)
+        logging.getLogger("solver_node").info("already serving? not a ready line")
+        assert find_ready(capsys.readouterr().err) is None
+        announce_ready(logging.getLogger("solver_node.cli"), **endpoints)
+        announce_ready(logging.getLogger("solver_node.cli"), publish="a later line is not read")
+        logged = capsys.readouterr().err
+        assert find_ready("# a launcher's header line\n" + logged) == endpoints
+        assert find_ready("\rrecorded: 0frame [00:00, ?frame/s]" + logged) == endpoints  # behind a progress bar
     logging.getLogger().handlers.clear()

@@ -6,26 +6,12 @@ Everything here waits with a deadline; nothing may block a test forever or leave
 """
 
 import re
-import socket
 import subprocess
 import time
 from pathlib import Path
 
-from facecap.processes import Node, node_argv
+from facecap.processes import Node, NodeNotReady, node_argv
 from protocol.sockets import ControlClient, ControlTimeout
-
-LOOPBACK = "127.0.0.1"
-
-
-def free_port() -> int:
-    """A loopback TCP port nobody holds right now (the kernel's pick), for nodes that must restart on it."""
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as probe:
-        probe.bind((LOOPBACK, 0))
-        return probe.getsockname()[1]
-
-
-def tcp(port: int) -> str:
-    return f"tcp://{LOOPBACK}:{port}"
 
 
 def start(name: str, command: str, options: dict, log_dir: Path) -> Node:
@@ -63,19 +49,6 @@ def wait_exit(node: Node, timeout_s: float) -> int:
         raise AssertionError(f"{node.name} still running after {timeout_s} s:\n{node.log_tail(40)}") from None
 
 
-def wait_until(predicate, timeout_s: float, interval_s: float = 0.05, what: str = "condition"):
-    deadline = time.monotonic() + timeout_s
-    while time.monotonic() < deadline:
-        value = predicate()
-        if value:
-            return value
-        time.sleep(interval_s)
-    value = predicate()
-    if not value:
-        raise AssertionError(f"timed out after {timeout_s} s waiting for {what}")
-    return value
-
-
 def solver_options(model: Path, frames: str, publish: str, control: str, **extra) -> dict:
     """solver-node online flags for tests: CPU, fp32, two threads at most (the test machine is shared)."""
     return {
@@ -104,8 +77,11 @@ def start_solver(
 ) -> tuple[Node, str, str]:
     """Start `solver-node online` and wait until it is serving; returns (node, publish endpoint, control endpoint)."""
     node = start(name, "solver-node online", solver_options(model, frames, publish, control, **extra), log_dir)
-    found = wait_for_log(node, r"publishing (\S+), control (\S+)", timeout_s)
-    return node, found.group(1), found.group(2)
+    try:
+        ready = node.wait_ready(timeout_s)
+    except NodeNotReady as error:
+        raise AssertionError(str(error)) from None
+    return node, ready["publish"], ready["control"]
 
 
 def solver_stats(control: str, timeout_ms: int = 2000, curve=None) -> dict:

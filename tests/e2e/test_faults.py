@@ -16,6 +16,7 @@ import pytest
 import zmq
 
 from bench.soak import MjpegCamera
+from common.logs import find_ready
 from formats.media import open_frames
 from formats.pointcache import read_pc2
 from formats.take import TakeReader
@@ -23,19 +24,18 @@ from protocol import Frame
 from protocol.sockets import Publisher, Subscriber, make_header, new_stream_id
 from tests.e2e.chain import (
     established_to,
-    free_port,
     log_text,
     solver_stats,
     start,
     start_solver,
     stop,
-    tcp,
     try_solver_stats,
     wait_exit,
     wait_for_log,
-    wait_until,
 )
+from tests.ports import free_port, tcp
 from tests.solver.helpers import random_images
+from tests.waiting import wait_until
 
 
 def capture_counts(node) -> dict:
@@ -266,7 +266,9 @@ def test_a_client_that_never_reads_slows_nobody(long_video, model_path, logs):
         f"\nslow client: fast client {alone[0]:.1f} fps alone, {beside:.1f} fps beside a stalled client "
         f"(ratio {beside / alone[0]:.2f}); solver fps_out {alone[1]['fps_out']:.1f} -> {stats['fps_out']:.1f}"
     )
-    assert alone[0] > 20, "the reference window itself is too slow to compare"
+    # The reference must be a real stream, whatever this machine's speed: the solver published in that window
+    # and the fast client kept up with it. Then every comparison below is a ratio within one run.
+    assert alone[1]["fps_out"] > 0 and alone[0] >= 0.7 * alone[1]["fps_out"], "the reference window is no stream"
     assert beside >= 0.7 * alone[0] and stats["fps_out"] >= 0.7 * alone[1]["fps_out"]
     assert fast.subscriber.stats.sequence_gaps == 0  # the fast client lost nothing while the other stalled
     assert backed_up
@@ -344,13 +346,12 @@ def test_full_disk_under_the_recorder_is_a_clear_error_and_no_complete_looking_c
         recorder = start(
             "recorder", "facecap record", {"connect": publish, "control": control, "out": str(tiny_disk / "rec")}, logs
         )
-        port = int(publish.rsplit(":", 1)[1])
+        # ready: its subscription has reached the solver (or it already failed on the full disk)
         wait_until(
-            lambda: established_to(recorder.process.pid, port) or not recorder.running,
-            30,
-            what="the recorder to connect",
+            lambda: find_ready(log_text(recorder)) or not recorder.running,
+            60,
+            what="the recorder to be ready",
         )
-        time.sleep(0.5)
         stream = new_stream_id()
         for seq, image in enumerate(random_images(60, (60, 80))):
             feed.send(Frame(make_header(stream, seq), image, (0, 0, 300, 400), (300, 400)))

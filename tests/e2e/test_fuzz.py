@@ -14,17 +14,16 @@ from formats.take import TakeReader
 from protocol import ErrorReply, Header, Request, decode, encode
 from protocol.sockets import Subscriber
 from tests.e2e.chain import (
-    free_port,
     listening_addresses,
     solver_stats,
     start,
     start_solver,
     stop,
-    tcp,
     wait_exit,
-    wait_until,
 )
+from tests.ports import free_port, tcp
 from tests.solver.helpers import make_frame, random_images
+from tests.waiting import wait_until
 
 INPUT_HW = (60, 80)
 

@@ -9,7 +9,6 @@ uint8 images (the take holds exactly what was pushed), so nothing may differ, no
 import json
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import numpy as np
@@ -18,16 +17,13 @@ from formats.mesh import read_obj
 from formats.pointcache import read_pc2
 from formats.take import TakeReader
 from tests.e2e.chain import (
-    established_to,
-    free_port,
     solver_stats,
     start,
     start_solver,
     stop,
-    tcp,
     wait_exit,
-    wait_until,
 )
+from tests.ports import free_port, tcp
 
 
 def venv_script(name: str) -> str:
@@ -48,10 +44,8 @@ def test_lossless_chain_frames_in_equal_frames_out_and_equal_the_batch_solve(
             {"connect": publish, "control": control, "out": str(tmp_path / "rec"), "frames": frames, "idle_stop_s": 20},
             logs,
         )
-        port = int(publish.rsplit(":", 1)[1])
-        wait_until(lambda: established_to(recorder.process.pid, port), 30, what="the recorder to subscribe")
-        # The SUB's subscription travels right after the ZMTP handshake; give it a moment to land.
-        time.sleep(0.5)
+        # ready = its subscription reached the solver (a solver heartbeat arrived): no frame is lost to it
+        recorder.wait_ready(60)
         take = tmp_path / "take"
         capture = start(
             "capture",

@@ -20,15 +20,14 @@ from protocol import DescribeReply, ErrorReply, Header, Pong, Request, StatsRepl
 from protocol.curve import CurveClient
 from protocol.sockets import ControlClient, ControlTimeout, Subscriber
 from tests.e2e.chain import (
-    free_port,
     log_text,
     start,
     start_solver,
     stop,
-    tcp,
     wait_exit,
-    wait_until,
 )
+from tests.ports import free_port, tcp
+from tests.waiting import wait_until
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -178,7 +177,8 @@ def test_only_allowed_keys_receive(long_video, model_path, keys, logs, tmp_path)
 PROBE = """
 import json, subprocess, sys, time
 from pathlib import Path
-from tests.e2e.chain import listening_addresses, start, stop, wait_for_log, wait_until, established_to
+from tests.e2e.chain import listening_addresses, start, stop, wait_for_log, established_to
+from tests.waiting import wait_until
 subprocess.run(["ip", "link", "set", "lo", "up"], check=True)
 model, video, logs, out = sys.argv[1:5]
 solver = start("solver", "solver-node online", {"model": model, "provider": "cpu", "threads": 1, "no_spin": True}, logs)
@@ -186,7 +186,7 @@ capture = start("capture", "capture-node run", {"source": video, "model": model,
                                                 "lossless": "tcp://127.0.0.1:5552"}, logs)
 recorder = start("recorder", "facecap record", {"out": out}, logs)
 try:
-    wait_for_log(solver, "publishing", 60)
+    wait_for_log(solver, " ready ", 60)
     wait_until(lambda: established_to(recorder.process.pid, 5560), 30, what="recorder connected")
     wait_until(lambda: len(listening_addresses(capture.process.pid)) >= 3, 30, what="capture sockets")
     print(json.dumps({n.name: listening_addresses(n.process.pid) for n in (solver, capture, recorder)}))
@@ -302,7 +302,7 @@ def test_control_socket_has_no_request_that_writes_or_runs(model_path, tmp_path)
     try:
         context = zmq.Context.instance()
         wait_until(
-            lambda: process.poll() is not None or b"publishing" in (logs / "solver.log").read_bytes(),
+            lambda: process.poll() is not None or b" ready " in (logs / "solver.log").read_bytes(),
             60,
             what="the solver to start",
         )

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
-from tests.facecap.conftest import free_port_block
+from tests.ports import port_block
 
 FACECAP = str(Path(sys.executable).with_name("facecap"))
 
@@ -33,9 +33,7 @@ def test_demo_runs_the_whole_chain_and_a_second_run_reuses_the_cache(tmp_path):
         "--preset",
         "tiny",
     ]
-    first = subprocess.run(
-        [*args, "--base-port", str(free_port_block(12))], capture_output=True, text=True, timeout=900
-    )
+    first = subprocess.run([*args, "--base-port", str(port_block(12))], capture_output=True, text=True, timeout=900)
     assert first.returncode == 0, first.stdout[-4000:] + first.stderr[-4000:]
     assert "facecap demo summary" in first.stdout
     summary = json.loads((work / "live" / "summary.json").read_text())
@@ -59,8 +57,6 @@ def test_demo_runs_the_whole_chain_and_a_second_run_reuses_the_cache(tmp_path):
     for plot in ("convergence.png", "per_frame_rmse.png", "worst_frames.png"):
         assert (Path(summary["paths"]["plots"]) / plot).exists()
 
-    second = subprocess.run(
-        [*args, "--base-port", str(free_port_block(12))], capture_output=True, text=True, timeout=300
-    )
+    second = subprocess.run([*args, "--base-port", str(port_block(12))], capture_output=True, text=True, timeout=300)
     assert second.returncode == 0, second.stdout[-4000:] + second.stderr[-4000:]
     assert "synthetic actor: cached" in second.stdout and "model: cached" in second.stdout

@@ -8,8 +8,10 @@ import tomllib
 from pathlib import Path
 
 import numpy as np
+import pytest
 
-from tests.facecap.conftest import free_port_block
+from facecap.processes import Node, NodeNotReady
+from tests.ports import port_block
 
 FACECAP = str(Path(sys.executable).with_name("facecap"))
 
@@ -31,7 +33,7 @@ def test_launcher_runs_solver_recorder_and_capture_from_one_config(tiny_actor, t
         source_size=actor.source_size,
         crop=actor.crop.as_tuple(),
     )
-    base = free_port_block(4)
+    base = port_block(4)
     frames_ep, verts_ep, control_ep = (f"tcp://127.0.0.1:{base + i}" for i in range(3))
     config = tmp_path / "shoot.toml"
     config.write_text(f'''
@@ -64,6 +66,9 @@ no_progress = true
         [FACECAP, "run", str(config), "--logs", str(tmp_path / "logs")], capture_output=True, text=True, timeout=180
     )
     assert result.returncode == 0, result.stdout + result.stderr
+    # capture started only once the solver served and the recorder's subscription had reached it
+    assert f"solver ready: frames={frames_ep} publish={verts_ep} control={control_ep}" in result.stderr
+    assert f"recorder ready: connect={verts_ep}" in result.stderr
     for role in ("solver", "recorder", "capture"):
         assert (tmp_path / "logs" / f"{role}.log").exists()
         # Each node got its own table as its --config file, read by the node's own config mechanism.
@@ -77,6 +82,13 @@ no_progress = true
     cache = read_pc2(tmp_path / "cache" / "vertices.pc2")
     assert 0 < len(cache) <= shot.frame_count and cache.shape[1:] == (len(actor.template.vertices), 3)
     assert np.isfinite(cache).all()
+
+
+def test_a_node_that_exits_before_it_is_ready_is_reported_with_its_log(tmp_path):
+    script = "import sys; print('model.onnx: not an ONNX file'); sys.exit(1)"
+    node = Node("solver", [sys.executable, "-c", script], tmp_path / "solver.log").start()
+    with pytest.raises(NodeNotReady, match=r"(?s)solver exited \(1\) before it was ready.*not an ONNX file"):
+        node.wait_ready(60)
 
 
 def test_launcher_refuses_an_unknown_section_and_names_the_file(tmp_path):

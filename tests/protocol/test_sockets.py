@@ -126,22 +126,27 @@ def test_slow_subscriber_never_blocks_publisher():
 
 
 def test_conflating_subscriber_sees_only_the_newest():
-    with Publisher("tcp://127.0.0.1:*") as pub, Subscriber(pub.endpoint, ["verts/f32"], latest_only=True) as sub:
-        wait_joined(pub, sub)
-        pub.send(vertex_frame(0))
-        assert sub.recv(timeout_ms=2000).header.seq == 0
-        for seq in range(1, 100):
-            pub.send(vertex_frame(seq))
-        seqs = []
-        deadline = time.monotonic() + 5
-        while 99 not in seqs and time.monotonic() < deadline:
-            message = sub.recv(timeout_ms=100)
-            if message is not None:
+    # inproc hands each message to the receiving socket's pipe before send() returns, so the whole burst has
+    # landed when the loop ends and nothing depends on how fast the reader polls (over TCP it trickles in).
+    context = zmq.Context()
+    try:
+        with (
+            Publisher("inproc://conflate", context=context) as pub,
+            Subscriber(pub.endpoint, ["verts/f32"], latest_only=True, context=context) as sub,
+        ):
+            wait_joined(pub, sub)
+            pub.send(vertex_frame(0))
+            assert sub.recv(timeout_ms=2000).header.seq == 0
+            for seq in range(1, 100):
+                pub.send(vertex_frame(seq))
+            seqs = []
+            while (message := sub.recv(timeout_ms=100)) is not None:
                 seqs.append(message.header.seq)
-            time.sleep(0.05)  # let the burst land: the socket's single slot keeps only the newest
-        assert seqs[-1] == 99 and len(seqs) <= 3, seqs
-        assert sub.recv(timeout_ms=100) is None  # nothing stale left behind
-        assert sub.stats.sequence_gaps == 99 - len(seqs)  # conflated away locally, and counted
+            assert seqs == [99], seqs  # the socket's single slot keeps only the newest
+            assert sub.recv(timeout_ms=100) is None  # nothing stale left behind
+            assert sub.stats.sequence_gaps == 99 - len(seqs)  # conflated away locally, and counted
+    finally:
+        context.destroy(linger=0)
 
 
 def test_push_pull_is_lossless_and_times_out_without_puller(tmp_path):

@@ -8,6 +8,7 @@ from pathlib import Path
 
 import zmq
 
+from common.logs import find_ready
 from protocol import Heartbeat, Pong, VertexFrame, encode
 from protocol.sockets import ControlClient, Pusher, Subscriber
 from tests.solver.conftest import INPUT_HW
@@ -65,6 +66,8 @@ def test_online_process_with_config_file(tiny_model, tmp_path):
         _, stderr = process.communicate(timeout=10)
         assert process.returncode == 0, stderr
         assert "stopped after 5 frames solved" in stderr
+        # the ready line names the endpoints the node actually holds (what a launcher or a test reads back)
+        assert find_ready(stderr) == {"frames": frames_ep, "publish": publish_ep, "control": control_ep}
     finally:
         if process.poll() is None:
             process.kill()

@@ -4,9 +4,9 @@ import time
 
 import numpy as np
 import pytest
-import zmq
 
 from protocol.messages import topic_prefix
+from tests.ports import free_port, tcp
 from tests.viewer.meshes import describe_reply, face_mesh, open_jaw
 from tests.viewer.solver_double import SolverDouble
 from viewer.client import StreamClient
@@ -15,16 +15,6 @@ from viewer.client import StreamClient
 @pytest.fixture(scope="module")
 def mesh():
     return face_mesh()
-
-
-def free_endpoints(count: int) -> list[str]:
-    sockets = [zmq.Context.instance().socket(zmq.PUB) for _ in range(count)]
-    endpoints = []
-    for s in sockets:
-        port = s.bind_to_random_port("tcp://127.0.0.1")
-        endpoints.append(f"tcp://127.0.0.1:{port}")
-        s.close(linger=0)
-    return endpoints
 
 
 def poll_until(client, condition, publish=None, timeout_s=5.0):
@@ -42,7 +32,7 @@ def poll_until(client, condition, publish=None, timeout_s=5.0):
 
 def test_describe_retries_until_the_solver_answers_then_frames_flow(mesh):
     rest, triangles = mesh
-    pub, control = free_endpoints(2)
+    pub, control = tcp(free_port()), tcp(free_port())  # bound later, when the solver comes up
     with StreamClient(pub, control, describe_timeout_ms=100, stale_ms=500) as client:
         t0 = time.monotonic()
         while time.monotonic() - t0 < 0.35:
@@ -68,10 +58,8 @@ def test_publisher_restart_is_shown_and_recovered_without_restarting_the_client(
     with StreamClient(pub, control, describe_timeout_ms=150, stale_ms=200, restarted_hold_ms=300) as client:
         poll_until(client, lambda: client.counts.frames >= 3, lambda: solver.publish(rest))
         assert client.status() == "connected" and client.model_id == "model-a"
-        solver.close()  # the solver process goes away
-        time.sleep(0.25)
-        client.poll(10)
-        assert client.status() == "stale"
+        solver.close()  # the solver process goes away: once what was queued is drained, silence is stale
+        poll_until(client, lambda: client.status() == "stale")
         solver = SolverDouble(describe_reply(rest, triangles, model_id="model-b"), pub, control)
         try:
             jaw = open_jaw(rest, 15.0)
@@ -130,9 +118,16 @@ def test_f16_and_pca_streams_decode_to_vertices(mesh):
         solver.close()
 
 
+def inproc_solver(reply, name: str) -> SolverDouble:
+    """A solver double on inproc endpoints (the client shares zmq.Context.instance()): inproc hands each
+    message to the subscriber's queue before publish() returns, so a burst has fully landed when the test
+    polls, with no sleep and no race against a TCP I/O thread."""
+    return SolverDouble(reply, f"inproc://{name}-vertices", f"inproc://{name}-control")
+
+
 def test_latest_only_counts_skipped_and_dropped_frames(mesh):
     rest, triangles = mesh
-    solver = SolverDouble(describe_reply(rest, triangles))
+    solver = inproc_solver(describe_reply(rest, triangles), "skipped")
     try:
         with StreamClient(solver.pub_endpoint, solver.control_endpoint) as client:
             poll_until(client, lambda: client.counts.frames > 0, lambda: solver.publish(rest))
@@ -142,7 +137,6 @@ def test_latest_only_counts_skipped_and_dropped_frames(mesh):
             for i in range(5):
                 solver.publish(open_jaw(rest, float(i)))
             solver.publish(open_jaw(rest, 9.0), skip_seq=3)  # three frames lost on the way
-            time.sleep(0.2)
             frame = client.poll(100)
             assert frame is not None and client.counts.frames == frames + 1
             np.testing.assert_allclose(frame.vertices, open_jaw(rest, 9.0))
@@ -159,9 +153,7 @@ def test_heartbeats_keep_the_stream_connected_without_frames(mesh):
         with StreamClient(solver.pub_endpoint, solver.control_endpoint, stale_ms=150) as client:
             poll_until(client, lambda: client.counts.heartbeats > 0, solver.heartbeat)
             assert client.status() == "connected" and client.counts.frames == 0
-            time.sleep(0.2)
-            client.poll(0)
-            assert client.status() == "stale"
+            poll_until(client, lambda: client.status() == "stale")  # heartbeats stopped: stale after 150 ms
     finally:
         solver.close()
 
@@ -187,7 +179,7 @@ def test_unknown_encoding_is_refused():
 
 def test_a_frame_with_non_finite_vertices_is_counted_and_never_shown(mesh):
     rest, triangles = mesh
-    solver = SolverDouble(describe_reply(rest, triangles))
+    solver = inproc_solver(describe_reply(rest, triangles), "non-finite")
     try:
         with StreamClient(solver.pub_endpoint, solver.control_endpoint) as client:
             poll_until(client, lambda: client.counts.frames > 0, lambda: solver.publish(rest))
@@ -196,7 +188,6 @@ def test_a_frame_with_non_finite_vertices_is_counted_and_never_shown(mesh):
             broken = rest.copy()
             broken[7] = np.nan
             solver.publish(broken)
-            time.sleep(0.1)
             assert client.poll(100) is None
             assert client.counts.mismatched == 1 and "non-finite" in client.last_error
     finally:

@@ -39,9 +39,9 @@ def test_restart_is_shown_in_the_picture_and_a_new_topology_is_drawn():
         connected = tick_until(live, lambda: live.frames_shown >= 3, lambda: solver.publish(rest))
         assert status_color_pixels(connected, GOOD_RGB) > 20 and status_color_pixels(connected, BAD_RGB) == 0
         solver.close()
-        time.sleep(0.25)
-        stale = live.tick(10)
-        assert client.status() == "stale" and status_color_pixels(stale, WARN_RGB) > 8
+        # frames still queued keep it connected until drained; then 200 ms of silence make it stale
+        stale = tick_until(live, lambda: client.status() == "stale")
+        assert status_color_pixels(stale, WARN_RGB) > 8
         assert status_color_pixels(stale, GOOD_RGB) == 0
         # The solver comes back with another model: half the mesh (fewer vertices, other triangles).
         keep = rest[:, 1] > 0
