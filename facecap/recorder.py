@@ -82,12 +82,16 @@ def record_stream(
     progress=None,
     overwrite: bool = False,
     append: bool = False,
+    on_ready=None,
 ) -> RecorderResult:
     """Record until `frames` frames arrived, no data came for idle_stop_s after the first, or SIGINT/SIGTERM.
 
     An earlier recording in out_dir is refused unless `overwrite` (replace it) or `append` (add to it: same
     model only). Everything is recorded under partial names and put in place at the end, so a run that
     receives nothing, or fails, leaves an earlier recording as it was.
+
+    `on_ready()` is called once, when the subscription has reached the solver (its first heartbeat or
+    frame arrived): from then on no frame the solver publishes is lost to the subscription handshake.
     """
     out_dir = Path(out_dir)
     with OutputLock(out_dir, "facecap record"):
@@ -95,7 +99,9 @@ def record_stream(
         describe = describe_solver(control, describe_timeout_s, curve)
         if earlier is not None:
             _check_same_model(out_dir, earlier, describe)
-        return _record(connect, out_dir, describe, earlier, encoding, frames, idle_stop_s, curve, fps, progress)
+        return _record(
+            connect, out_dir, describe, earlier, encoding, frames, idle_stop_s, curve, fps, progress, on_ready
+        )
 
 
 def _earlier_recording(out_dir: Path, overwrite: bool, append: bool) -> dict | None:
@@ -132,7 +138,7 @@ def _check_same_model(out_dir: Path, earlier: dict, describe: DescribeReply) -> 
         )
 
 
-def _record(connect, out_dir: Path, describe, earlier, encoding, frames, idle_stop_s, curve, fps, progress):
+def _record(connect, out_dir: Path, describe, earlier, encoding, frames, idle_stop_s, curve, fps, progress, on_ready):
     vertex_count = describe.rest.shape[0]
     stop = {"now": False}
 
@@ -161,6 +167,9 @@ def _record(connect, out_dir: Path, describe, earlier, encoding, frames, idle_st
             while not stop["now"] and (frames is None or len(seqs) < frames):
                 got = sub.recv_with_bytes(timeout_ms=200)
                 now_s = time.monotonic()
+                if on_ready is not None and (got is not None or sub.stats.heartbeats):
+                    on_ready()
+                    on_ready = None
                 if got is None:
                     if idle_stop_s is not None and last_data_s is not None and now_s - last_data_s > idle_stop_s:
                         break
