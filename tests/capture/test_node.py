@@ -244,14 +244,23 @@ def test_a_slow_disk_is_reported_and_still_loses_nothing(tmp_path, monkeypatch):
     from formats import take as take_module
 
     real = take_module._write_all
+    warned = threading.Event()
 
-    def slow_disk(fd, data):
-        time.sleep(0.015)
+    def stalled_disk(fd, data):
+        # The disk stalls until the node has said it is behind: how far behind it gets then does not
+        # depend on how fast this machine decodes the video.
+        warned.wait(30)
         real(fd, data)
 
-    monkeypatch.setattr(take_module, "_write_all", slow_disk)
+    monkeypatch.setattr(take_module, "_write_all", stalled_disk)
     video = write_video(tmp_path / "a.mkv", frames=120, size=(160, 120))
     events = []
+
+    def on_event(event):
+        events.append(event)
+        if "frames behind: the disk is slower" in event:
+            warned.set()
+
     config = CaptureConfig(
         source=str(video),
         realtime=False,
@@ -261,8 +270,8 @@ def test_a_slow_disk_is_reported_and_still_loses_nothing(tmp_path, monkeypatch):
         preview=None,
         take=str(tmp_path / "T"),
     )
-    counts = CaptureNode(config, on_event=events.append).run()
-    assert counts.captured == counts.recorded == 120 and counts.max_take_queue > 60
+    counts = CaptureNode(config, on_event=on_event).run()
+    assert counts.captured == counts.recorded == 120 and counts.max_take_queue > 30
     assert any("frames behind: the disk is slower" in e for e in events)
     assert [f.header.seq for f in TakeReader(tmp_path / "T")] == list(range(120))
 
