@@ -30,6 +30,7 @@ SHOT_TOML = "shot.toml"
 VIDEO_NAMES = ("video.mp4", "video.mkv", "video.mov")
 FRAMES_DIR = "frames"
 VERTEX_NAMES = ("vertices.npy", "vertices.pc2")
+CLEAN_VERTICES_NAME = "vertices_clean.npy"  # optional noise-free truth beside the tracked vertices
 MESHES_DIR = "meshes"
 SHOT_KINDS = ("rom", "facs", "pangram", "in_character")
 SPLITS = ("train", "val")

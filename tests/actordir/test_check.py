@@ -89,6 +89,22 @@ def test_vertex_count_and_non_finite(actor_dir):
     assert "2 frame(s)" in bad.message
 
 
+def test_noise_free_truth_is_optional_and_checked_when_present(actor_dir):
+    v = np.load(actor_dir / "shots/rom_01/vertices.npy")
+    write_npy(actor_dir / "shots/rom_01/vertices_clean.npy", v)
+    shot = load_actor(actor_dir).shot("rom_01")
+    np.testing.assert_array_equal(shot.vertices_clean(), v)
+    assert load_actor(actor_dir).shot("facs_01").vertices_clean() is None  # optional
+    write_npy(actor_dir / "shots/rom_01/vertices_clean.npy", v[:5])
+    bad = v[:, :-1].copy()
+    write_npy(actor_dir / "shots/facs_01/vertices_clean.npy", bad)
+    problems = {p.shot: p for p in check_actor(actor_dir)}
+    assert problems["rom_01"].code == "frame_count_mismatch"
+    assert problems["rom_01"].file == "shots/rom_01/vertices_clean.npy"
+    assert "5 frames of noise-free vertices but 6 tracked frames" in problems["rom_01"].message
+    assert problems["facs_01"].code == "vertex_count_mismatch"
+
+
 @pytest.mark.parametrize("decode", ["all", "ends"])
 def test_truncated_and_unreadable_video(actor_dir, decode):
     data = (actor_dir / "shots/scene_01/video.mkv").read_bytes()

@@ -7,7 +7,15 @@ from click.testing import CliRunner
 from formats.preprocess import Crop
 from trainer.actordir import check_actor, load_actor
 from trainer.cli import main as trainer_main
-from trainer.synth.actor import SHOT_FRAMES_RANGE, actor_plan, plan_shots, shot_micro_motion, shot_performance
+from trainer.synth.actor import (
+    SHOT_FRAMES_RANGE,
+    TRACKING_NOISE_MM,
+    actor_plan,
+    plan_shots,
+    shot_micro_motion,
+    shot_performance,
+    shot_tracking_noise,
+)
 from trainer.synth.face import FaceModel
 from trainer.synth.render import CameraRenderer, HeadPose
 
@@ -59,7 +67,11 @@ def test_shots_hold_the_ground_truth_and_the_rendered_frames(actor_dir):
     micro = shot_micro_motion(plans[shot.name], SEED, FPS, face.micro_count)
     stored = np.asarray(shot.vertices())
     expected = np.stack([face.evaluate(c, m) for c, m in zip(controls, micro, strict=True)])
-    np.testing.assert_array_equal(stored, expected)  # head-stabilised: no head motion in the vertices
+    np.testing.assert_array_equal(shot.vertices_clean(), expected)  # head-stabilised truth, no head motion
+    noise = shot_tracking_noise(plans[shot.name], SEED, FPS, face, TRACKING_NOISE_MM)
+    np.testing.assert_array_equal(stored, expected + noise)  # the targets are tracked: truth + tracking noise
+    noise_mm = 10 * np.sqrt(np.mean(np.sum((stored - expected)[:, face.template.mask] ** 2, axis=2)))
+    assert abs(noise_mm - TRACKING_NOISE_MM) < 1e-3
     renderer = CameraRenderer(face, *SIZE)
     try:
         assert Crop(*renderer.crop) == actor.crop

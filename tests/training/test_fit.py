@@ -65,6 +65,33 @@ def test_tiny_fit_loss_falls_and_exports(tiny_run, small_actor):
     assert "mean face baseline" in (tiny_run / "report.md").read_text()
 
 
+def test_eval_tells_network_error_from_tracking_noise(tiny_run, small_actor, tmp_path):
+    """With vertices_clean.npy beside the (tracked) targets, eval scores against both."""
+    from trainer.training.evaluate import evaluate_run
+
+    actor, run = tmp_path / "actor", tmp_path / "run"
+    shutil.copytree(small_actor, actor)
+    shutil.copytree(tiny_run, run)
+    rng = np.random.default_rng(3)
+    val_noise = []
+    for shot_dir in sorted((actor / "shots").iterdir()):
+        targets = np.load(shot_dir / "vertices.npy")
+        noise = rng.normal(0.0, 0.012, targets.shape).astype(np.float32)
+        np.save(shot_dir / "vertices_clean.npy", targets - noise)
+        if 'split = "val"' in (shot_dir / "shot.toml").read_text():
+            val_noise.append(noise)
+    figures = evaluate_run(run, actor_dir=actor, log=lambda *_: None)
+    mask = read_card(run / "model.onnx").mask.astype(bool)
+    noise = np.concatenate(val_noise)[:, mask]
+    expected_mm = 10.0 * np.sqrt(np.mean(np.sum(noise.astype(np.float64) ** 2, axis=2)))
+    vs_clean = figures["vs_clean"]
+    assert abs(vs_clean["target_noise_rmse_mm"] - expected_mm) < 1e-3
+    assert vs_clean["rmse_mm"] != figures["rmse_mm"]
+    assert set(vs_clean["region_rmse_mm"]) == set(figures["region_rmse_mm"])
+    assert "tracked targets vs truth (tracking noise)" in (run / "report.md").read_text()
+    assert "vs_clean" not in evaluate_run(tiny_run, log=lambda *_: None)  # no truth, no such figures
+
+
 def test_resume_after_a_crash_repeats_the_uninterrupted_run(small_actor, tmp_path, monkeypatch):
     straight = fit(small_actor, _options(tmp_path / "a", epochs=4), quiet=True, evaluate_after=False)
     real_predict = train_module.predict

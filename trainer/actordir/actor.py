@@ -16,6 +16,7 @@ import numpy as np
 
 from common.atomic import PARTIAL_SUFFIX
 from formats.actordir import (
+    CLEAN_VERTICES_NAME,
     FRAMES_DIR,
     MESHES_DIR,
     REQUIRED_UNITS,
@@ -65,10 +66,17 @@ class Shot:
     frame_count: int
     fps: float
     notes: str = ""
+    clean_vertices_path: Path | None = None  # vertices_clean.npy: the noise-free truth, where known
 
     def open_frames(self, backend: str = "auto") -> FrameSource:
         """A streaming reader of this shot's BGR frames (close it, or use it as a context manager)."""
         return open_frames(self.frames_path, fps=self.fps, backend=backend)
+
+    def vertices_clean(self, mmap: bool = True) -> np.ndarray | None:
+        """(T, V, 3) float32 cm noise-free truth beside the tracked vertices, or None (ACTOR_DIR.md)."""
+        if self.clean_vertices_path is None:
+            return None
+        return _read_vertices(self.clean_vertices_path, mmap=mmap).astype(np.float32, copy=False)
 
     def vertices(self, mmap: bool = True) -> np.ndarray:
         """(T, V, 3) float32 cm; memory-mapped for .npy/.pc2, loaded for OBJ sequences."""
@@ -285,6 +293,19 @@ def _check_shot(root, shot_dir: Path, meta, vertex_count, decode, progress, repo
             frame=min(frame_count, vert_count),
         )
         bad = True
+    clean_path = shot_dir / CLEAN_VERTICES_NAME
+    if clean_path.is_file():
+        clean_count = _check_vertices(root, shot_dir, name, [clean_path], vertex_count, report)
+        if clean_count is None:
+            bad = True
+        elif vert_count is not None and clean_count != vert_count:
+            report(
+                _rel(root, clean_path),
+                f"{clean_count} frames of noise-free vertices but {vert_count} tracked frames; they must pair up",
+                "frame_count_mismatch",
+                shot=name,
+            )
+            bad = True
     if toml.sha256 is not None and decode == "all":
         _check_checksums(root, shot_dir, name, toml.sha256, report)
     if declared_count is not None and frame_count is not None and frame_count != declared_count:
@@ -300,7 +321,16 @@ def _check_shot(root, shot_dir: Path, meta, vertex_count, decode, progress, repo
     if bad:
         return name, None
     return name, Shot(
-        name, kind, split, shot_dir, frames_found[0], vertex_found[0], frame_count, meta.get("fps") or 0.0, notes
+        name,
+        kind,
+        split,
+        shot_dir,
+        frames_found[0],
+        vertex_found[0],
+        frame_count,
+        meta.get("fps") or 0.0,
+        notes,
+        clean_path if clean_path.is_file() else None,
     )
 
 

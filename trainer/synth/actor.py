@@ -36,10 +36,12 @@ from trainer.synth.performance import (
 )
 from trainer.synth.render import CameraRenderer, HeadPose
 from trainer.synth.rig import RIG_NOTE, synth_rig, true_weights
+from trainer.synth.tracking import tracking_noise
 
 KIND_SHARE = {"rom": 0.05, "facs": 0.05, "pangram": 0.30, "in_character": 0.60}
 VAL_KIND_SHARE = {"pangram": 1.0 / 3.0, "in_character": 2.0 / 3.0}
 SHOT_FRAMES_RANGE = (100, 2000)
+TRACKING_NOISE_MM = 0.2  # RMS left by multi-view optical-flow tracking (~0.1-0.3 mm)
 HEAD_MOTION_AMOUNT = {"rom": 0.6, "facs": 0.6, "pangram": 0.8, "in_character": 1.0}
 
 
@@ -137,6 +139,12 @@ def shot_micro_motion(plan: ShotPlan, seed: int, fps: float, count: int) -> np.n
     return generate_micro_motion(plan.frames, fps, np.random.default_rng([seed, 0x5407, plan.index, 1]), count)
 
 
+def shot_tracking_noise(plan: ShotPlan, seed: int, fps: float, face: FaceModel, rms_mm: float) -> np.ndarray:
+    """(T, V, 3) cm tracking noise of one planned shot (a stream of its own)."""
+    rng = np.random.default_rng([seed, 0x5407, plan.index, 2])
+    return tracking_noise(rng, plan.frames, fps, face.rest_vertices, face.template.mask, rms_mm)
+
+
 def _dir_bytes(path: Path) -> int:
     return sum(p.stat().st_size for p in path.rglob("*") if p.is_file())
 
@@ -152,10 +160,16 @@ def synthesize_actor(
     codec: str = "ffv1",
     overwrite: bool = False,
     progress: bool = True,
+    tracking_noise_mm: float = TRACKING_NOISE_MM,
 ) -> SynthSummary:
-    """Write a synthetic actor_dir of about `minutes` of footage; returns what was written and how fast."""
+    """Write a synthetic actor_dir of about `minutes` of footage; returns what was written and how fast.
+
+    The vertices written are what a tracker would export (the truth plus tracking_noise_mm RMS of
+    correlated noise); the truth goes to each shot's vertices_clean.npy when there is noise."""
     if not minutes > 0:
         raise ValueError(f"minutes must be > 0, got {minutes}")
+    if not tracking_noise_mm >= 0:
+        raise ValueError(f"tracking_noise_mm must be >= 0, got {tracking_noise_mm}")
     width, height = int(source_size[0]), int(source_size[1])
     out_dir = Path(out_dir)
     started = time.perf_counter()
@@ -190,12 +204,16 @@ def synthesize_actor(
                 bar.set_postfix_str(plan.name)
                 with writer.add_shot(plan.name, plan.kind, plan.split, notes=f"seed {seed}, shot {plan.index}") as shot:
                     shot.save_array("rig_weights.npy", true_weights(rig, face.control_names, controls))
+                    truth = np.stack([face.evaluate(c, m) for c, m in zip(controls, micro, strict=True)])
+                    noise = shot_tracking_noise(plan, seed, fps, face, tracking_noise_mm)
+                    if tracking_noise_mm > 0:
+                        shot.save_array("vertices_clean.npy", truth)
                     for t in range(plan.frames):
                         tic = time.perf_counter()
-                        vertices = face.evaluate(controls[t], micro[t])
-                        frame = renderer.render(vertices, HeadPose.from_array(head[t]), float(gain[t]))
+                        # The camera sees the real face; only the exported vertices carry the tracker's error.
+                        frame = renderer.render(truth[t], HeadPose.from_array(head[t]), float(gain[t]))
                         toc = time.perf_counter()
-                        shot.append(frame, vertices)
+                        shot.append(frame, truth[t] + noise[t])
                         write_s += time.perf_counter() - toc
                         render_s += toc - tic
                         frames_written += 1

@@ -8,7 +8,7 @@ from __future__ import annotations
 import click
 
 from common.cli import CONTEXT, Command, config_option
-from trainer.synth.actor import describe, synthesize_actor
+from trainer.synth.actor import TRACKING_NOISE_MM, describe, synthesize_actor
 
 
 @click.command(cls=Command, context_settings=CONTEXT)
@@ -37,10 +37,20 @@ from trainer.synth.actor import describe, synthesize_actor
     default="ffv1",
     help="Frame video codec: ffv1 is lossless, h264 ~15x smaller.",
 )
+@click.option(
+    "--tracking-noise-mm",
+    type=click.FloatRange(min=0.0),
+    default=TRACKING_NOISE_MM,
+    show_default=True,
+    metavar="MM",
+    help="RMS of the tracking noise in the written vertices (0: exact); the truth goes to vertices_clean.npy.",
+)
 @click.option("--overwrite/--no-overwrite", default=False, help="Replace an existing actor in OUT_DIR.")
 @click.option("--progress/--no-progress", default=True, help="Show a progress bar.")
 @config_option()
-def synth(out_dir, minutes, seed, width, height, fps, val_fraction, name, codec, overwrite, progress):
+def synth(
+    out_dir, minutes, seed, width, height, fps, val_fraction, name, codec, tracking_noise_mm, overwrite, progress
+):
     """Write a synthetic actor (rendered centre-camera frames + ground-truth vertices) to OUT_DIR."""
     summary = synthesize_actor(
         out_dir,
@@ -53,5 +63,6 @@ def synth(out_dir, minutes, seed, width, height, fps, val_fraction, name, codec,
         codec=codec,
         overwrite=overwrite,
         progress=progress,
+        tracking_noise_mm=tracking_noise_mm,
     )
     click.echo(describe(summary))

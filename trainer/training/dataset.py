@@ -49,13 +49,20 @@ class FrameSet:
 
     def subsample(self, max_frames: int) -> "FrameSet":
         """An even subsample (whole set when max_frames is 0 or not smaller); shot layout kept."""
-        if not max_frames or max_frames >= len(self):
+        keep = subsample_indices(len(self), max_frames)
+        if keep is None:
             return self
-        keep = np.unique(np.linspace(0, len(self) - 1, max_frames).round().astype(np.int64))
         starts = [int(np.searchsorted(keep, s)) for s in self.shot_starts]
         names = [n for n, s, e in zip(self.shot_names, starts, [*starts[1:], len(keep)], strict=True) if e > s]
         starts = sorted(set(s for s, e in zip(starts, [*starts[1:], len(keep)], strict=True) if e > s))
         return FrameSet(np.asarray(self.images[keep]), np.asarray(self.vertices[keep]), names, starts)
+
+
+def subsample_indices(count: int, max_frames: int) -> np.ndarray | None:
+    """The frames FrameSet.subsample keeps (None: all), so arrays beside a split can follow it."""
+    if not max_frames or max_frames >= count:
+        return None
+    return np.unique(np.linspace(0, count - 1, max_frames).round().astype(np.int64))
 
 
 def default_cache_dir() -> Path:

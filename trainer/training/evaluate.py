@@ -19,6 +19,7 @@ from common.atomic import atomic_write
 from formats.model_file import read_card
 from protocol.model_card import ModelCard
 from trainer.training import metrics, plots
+from trainer.training.dataset import subsample_indices
 from trainer.training.runs import RunError, read_metrics, read_options, write_json
 from trainer.training.train import load_data, open_actor
 
@@ -61,14 +62,16 @@ def accuracy_figures(
     mask: np.ndarray,
     regions: dict,
     shot_slices: list[slice],
+    clean: np.ndarray | None = None,
 ) -> dict:
-    """All figures of `trainer eval` for predictions vs ground truth (T, V, 3) cm."""
+    """All figures of `trainer eval` for predictions vs ground truth (T, V, 3) cm; with `clean` (the
+    noise-free truth beside tracked targets), the same against it under "vs_clean"."""
     animated = np.flatnonzero(np.asarray(mask, bool))
     mean_face = np.broadcast_to(pca_mean.reshape(1, -1, 3), truth.shape)
     floor = metrics.pca_reconstruction(truth, pca_mean, pca_basis)
     jitter_pred = metrics.jitter_mm(pred, shot_slices, animated)
     jitter_truth = metrics.jitter_mm(truth, shot_slices, animated)
-    return {
+    figures = {
         "frames": int(len(truth)),
         "animated_vertices": int(len(animated)),
         "rmse_mm": metrics.rmse_mm(pred, truth, animated),
@@ -81,6 +84,28 @@ def accuracy_figures(
             "ratio": jitter_pred / jitter_truth if jitter_truth > 0 else float("nan"),
         },
     }
+    if clean is not None:
+        # Tracked targets carry the tracker's error: against the truth, the network's own error shows.
+        clean_floor = metrics.pca_reconstruction(clean, pca_mean, pca_basis)
+        figures["vs_clean"] = {
+            "rmse_mm": metrics.rmse_mm(pred, clean, animated),
+            "target_noise_rmse_mm": metrics.rmse_mm(truth, clean, animated),
+            "mean_face_rmse_mm": metrics.rmse_mm(mean_face, clean, animated),
+            "pca_floor_rmse_mm": metrics.rmse_mm(clean_floor, clean, animated),
+            "region_rmse_mm": metrics.region_rmse_mm(pred, clean, regions, mask),
+        }
+    return figures
+
+
+def clean_truth(actor, options) -> np.ndarray | None:
+    """The validation split's noise-free truth (vertices_clean.npy of every val shot, subsampled as the
+    split is), or None where a val shot has none."""
+    shots = actor.val_shots
+    if not shots or any(s.clean_vertices_path is None for s in shots):
+        return None
+    full = np.concatenate([np.asarray(s.vertices_clean(), np.float32) for s in shots])
+    keep = subsample_indices(len(full), options.max_val_frames)
+    return full if keep is None else full[keep]
 
 
 def evaluate_run(run_dir, actor_dir=None, model: str = "model.onnx", worst: int = 3, log=print) -> dict:
@@ -100,7 +125,8 @@ def evaluate_run(run_dir, actor_dir=None, model: str = "model.onnx", worst: int 
     with np.load(pca_path) as pca:
         pca_mean, pca_basis = pca["mean"], pca["basis"]
     slices = [sl for _, sl in val.shot_slices()]
-    figures = accuracy_figures(pred, val.vertices, pca_mean, pca_basis, card.mask, card.regions, slices)
+    clean = clean_truth(actor, options)
+    figures = accuracy_figures(pred, val.vertices, pca_mean, pca_basis, card.mask, card.regions, slices, clean)
     figures.update(
         {
             "model": str(model_path),
@@ -144,9 +170,13 @@ def evaluate_run(run_dir, actor_dir=None, model: str = "model.onnx", worst: int 
     report = _report(run_dir, card, figures, records)
     with atomic_write(run_dir / f"report{suffix}.md", "w") as fh:
         fh.write(report)
+    against_truth = ""
+    if "vs_clean" in figures:
+        c = figures["vs_clean"]
+        against_truth = f"; vs noise-free truth {c['rmse_mm']:.3f} mm (target noise {c['target_noise_rmse_mm']:.3f})"
     log(
         f"eval {model_path.name}: val RMSE {figures['rmse_mm']:.3f} mm (mean face {figures['mean_face_rmse_mm']:.3f}, "
-        f"PCA floor {figures['pca_floor_rmse_mm']:.3f}) over {figures['frames']} frames; "
+        f"PCA floor {figures['pca_floor_rmse_mm']:.3f}){against_truth} over {figures['frames']} frames; "
         f"report {run_dir / f'report{suffix}.md'}"
     )
     return figures
@@ -185,7 +215,25 @@ def _report(run_dir: Path, card: ModelCard, f: dict, records: list[dict]) -> str
         f"| network / mean face | {100 * f['rmse_vs_mean_face']:.1f}% |",
         "",
     ]
-    lines += ["| region | RMSE mm |", "|---|---|", *[f"| {k} | {v:.3f} |" for k, v in f["region_rmse_mm"].items()], ""]
+    if "vs_clean" in f:
+        c = f["vs_clean"]
+        lines += [
+            "Against the noise-free truth (vertices_clean.npy), which the tracked targets miss by their noise:",
+            "",
+            "| figure | mm |",
+            "|---|---|",
+            f"| network vs truth | {c['rmse_mm']:.3f} |",
+            f"| tracked targets vs truth (tracking noise) | {c['target_noise_rmse_mm']:.3f} |",
+            f"| mean face vs truth | {c['mean_face_rmse_mm']:.3f} |",
+            f"| PCA-160 floor of the truth | {c['pca_floor_rmse_mm']:.3f} |",
+            "",
+        ]
+        regions = f["region_rmse_mm"]
+        lines += ["| region | RMSE mm vs targets | vs truth |", "|---|---|---|"]
+        lines += [f"| {k} | {v:.3f} | {c['region_rmse_mm'][k]:.3f} |" for k, v in regions.items()] + [""]
+    else:
+        lines += ["| region | RMSE mm |", "|---|---|", *[f"| {k} | {v:.3f} |" for k, v in f["region_rmse_mm"].items()]]
+        lines += [""]
     j = f["jitter_mm_per_frame2"]
     lines += [
         f"Temporal jitter (RMS second difference, mm/frame^2): prediction {j['prediction']:.4f}, "
