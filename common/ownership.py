@@ -368,6 +368,14 @@ def claim_output(directory, name: str, record: OutputRecord, *, paths=(), overwr
     return Claim(directory, name, record, "complete" if entry.state == "complete" else "resume", entry)
 
 
+def refuse_existing(*paths, overwrite: bool = False) -> None:
+    """For a command whose output is a file a person made or looks at (a picture, an exported model): an
+    existing one is replaced only when the command was given --overwrite."""
+    present = [str(p) for p in paths if p is not None and Path(p).exists()]
+    if present and not overwrite:
+        raise OutputExists(f"{', '.join(present)}: already exists; pass --overwrite to replace it, or choose another")
+
+
 def existing_record(directory, name: str) -> OutputRecord | None:
     entry = _read_ledger(Path(directory)).get(name)
     return entry.record if entry else None

@@ -17,6 +17,7 @@ import click
 
 from common.cli import CONTEXT, Command, Group, Size, config_option, log_options, setup_logging
 from common.errors import FacecapError
+from common.ownership import refuse_existing
 from formats.mesh import read_obj
 from formats.png import write_png
 from formats.pointcache import PointCacheError
@@ -337,6 +338,7 @@ def run_screenshot(
 )
 @click.option("--out", type=click.Path(dir_okay=False), default=None, help="PNG strip to write.")
 @click.option("--turntable", type=click.Path(dir_okay=False), default=None, help="MP4 turntable video to write.")
+@click.option("--overwrite", is_flag=True, help="Replace an existing --out or --turntable file.")
 @click.option(
     "--reference",
     type=click.Path(exists=True),
@@ -363,11 +365,25 @@ def run_screenshot(
     help="Antialiasing samples (review pictures favour quality over speed).",
 )
 def strip_command(
-    cache, mesh_path, out, turntable, reference, frame_count, views, size, fps, turns, heat_max_mm, wireframe, msaa
+    cache,
+    mesh_path,
+    out,
+    turntable,
+    overwrite,
+    reference,
+    frame_count,
+    views,
+    size,
+    fps,
+    turns,
+    heat_max_mm,
+    wireframe,
+    msaa,
 ):
     """Render a point cache to a PNG strip and/or a turntable video (headless, EGL)."""
     if not out and not turntable:
         raise click.UsageError("give --out strip.png and/or --turntable video.mp4")
+    refuse_existing(out, turntable, overwrite=overwrite)
     mesh = read_obj(mesh_path)
     frames = read_cache(cache, mesh.vertex_count)
     ref = None

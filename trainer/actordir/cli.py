@@ -23,6 +23,8 @@ from tqdm import tqdm
 from common.atomic import atomic_write
 from common.cli import CONTEXT, Command, Size, config_option  # noqa: E402
 from common.errors import ExitCode  # noqa: E402
+from common.names import describe_renaming  # noqa: E402
+from common.ownership import refuse_existing  # noqa: E402
 from formats.preprocess import PAPER_OUT_HW  # noqa: E402
 from trainer.actordir.actor import check_actor, count_frames_to_decode, load_actor
 from trainer.actordir.contact_sheet import write_contact_sheet
@@ -77,6 +79,9 @@ def check(actor_dir, decode, progress, json_out):
     click.echo(summary(actor))
 
     notes = vertex_notes(actor)
+    renamed = describe_renaming(actor.name, "actor.toml, field name:")
+    if renamed:
+        notes.append(renamed)
     if notes:
         click.echo(f"  {len(notes)} note(s) (legal data, but look before training):")
         for note in notes:
@@ -147,9 +152,11 @@ def summary(actor) -> str:
     help="Network input size for the preprocessed column.",
 )
 @click.option("--thumb-height", type=click.IntRange(64, 2000), default=320, help="Height of each raw thumbnail (px).")
+@click.option("--overwrite", is_flag=True, help="Replace an existing --out picture.")
 @config_option()
-def contact_sheet(actor_dir, out_path, per_kind, input_hw, thumb_height):
+def contact_sheet(actor_dir, out_path, per_kind, input_hw, thumb_height, overwrite):
     """Save a PNG of sample frames per shot kind: raw (crop drawn) beside the preprocessed network input."""
+    refuse_existing(out_path, overwrite=overwrite)
     actor = load_actor(actor_dir)  # an ActorDirError lists every problem, as `trainer check` would
     write_contact_sheet(actor, out_path, per_kind=per_kind, out_hw=tuple(input_hw), thumb_height=thumb_height)
     click.echo(f"wrote {out_path}")

@@ -150,12 +150,21 @@ def _print_options(options: TrainOptions, origins: dict) -> None:
 @click.argument("actor_dir", required=False, type=click.Path(exists=True, file_okay=False, path_type=Path))
 @click.option("--model", default="model.onnx", help="Model file in the run folder (e.g. model_int8.onnx).")
 @click.option("--worst", default=3, type=click.IntRange(min=1), help="Worst frames shown in the heat-map plot.")
+@click.option(
+    "--out",
+    "out_dir",
+    type=click.Path(file_okay=False, path_type=Path),
+    default=None,
+    help="Folder for report.md, eval.json and plots [default: RUN_DIR for the run's own actor, "
+    "RUN_DIR/eval-<actor> for another].",
+)
+@click.option("--overwrite", is_flag=True, help="Replace a report in the folder made on another actor's data.")
 @config_option()
-def evaluate(run_dir, actor_dir, model, worst):
+def evaluate(run_dir, actor_dir, model, worst, out_dir, overwrite):
     """Validation RMSE (mm) of RUN_DIR's exported model beside the mean-face and PCA-floor baselines, plus plots."""
     from trainer.training.evaluate import evaluate_run  # torch
 
-    evaluate_run(run_dir, actor_dir, model=model, worst=worst, log=click.echo)
+    evaluate_run(run_dir, actor_dir, model=model, worst=worst, log=click.echo, out_dir=out_dir, overwrite=overwrite)
 
 
 @click.command(cls=Command, context_settings=CONTEXT)
@@ -164,12 +173,13 @@ def evaluate(run_dir, actor_dir, model, worst):
 @click.option(
     "--out", type=click.Path(dir_okay=False, path_type=Path), help="Output file [default: RUN_DIR/model.onnx]."
 )
+@click.option("--overwrite", is_flag=True, help="Replace an existing --out file (RUN_DIR/model.onnx is the run's own).")
 @config_option()
-def export(run_dir, actor_dir, out):
+def export(run_dir, actor_dir, out, overwrite):
     """Export RUN_DIR's checkpoint to model.onnx (uint8 input, whitening inside, model card in metadata)."""
     from trainer.training.export import export_run  # torch
 
-    export_run(run_dir, actor_dir, out, log=click.echo)
+    export_run(run_dir, actor_dir, out, log=click.echo, overwrite=overwrite)
 
 
 @click.command(cls=Command, context_settings=CONTEXT)

@@ -23,6 +23,7 @@ import torch
 from tqdm import tqdm
 
 from common.atomic import commit, partial_path
+from common.names import safe_name
 from formats import preprocess as preprocess_module
 from formats.preprocess import preprocess
 from trainer.training.augment import AugmentRanges, augment, sample_rng
@@ -97,7 +98,8 @@ def load_split(actor, actor_dir, shots, out_hw: tuple[int, int], cache_dir=None,
     counts = [int(s.frame_count) for s in shots]
     starts = [int(v) for v in np.cumsum([0, *counts])[:-1]]
     cache_dir = Path(cache_dir) if cache_dir else default_cache_dir()
-    path = cache_dir / f"{actor.name}-{split}-{out_hw[0]}x{out_hw[1]}-{cache_key(actor_dir, shots, crop, out_hw)}.npy"
+    key = cache_key(actor_dir, shots, crop, out_hw)
+    path = cache_dir / f"{safe_name(actor.name)}-{split}-{out_hw[0]}x{out_hw[1]}-{key}.npy"  # names from files
     if not path.is_file():
         _build_cache(path, actor, shots, counts, out_hw, split)
     images = np.load(path, mmap_mode="r")

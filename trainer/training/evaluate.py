@@ -16,6 +16,8 @@ from onnxruntime.capi.onnxruntime_pybind11_state import Fail, InvalidArgument, I
 from tqdm import tqdm
 
 from common.atomic import atomic_write
+from common.names import safe_name
+from common.ownership import FileRecord, OutputRecord, claim_output, input_identity
 from formats.model_file import read_card
 from protocol.model_card import ModelCard
 from trainer.training import metrics, plots
@@ -83,15 +85,38 @@ def accuracy_figures(
     }
 
 
-def evaluate_run(run_dir, actor_dir=None, model: str = "model.onnx", worst: int = 3, log=print) -> dict:
+def evaluate_run(
+    run_dir,
+    actor_dir=None,
+    model: str = "model.onnx",
+    worst: int = 3,
+    log=print,
+    out_dir=None,
+    overwrite: bool = False,
+) -> dict:
+    """Figures, plots and report.md of a run's model on an actor's validation shots. The run's own report is
+    only ever of the run's own actor: another actor's numbers go to RUN_DIR/eval-<actor>/ (or out_dir), and a
+    report folder that holds another actor's report is refused unless overwrite."""
     run_dir = Path(run_dir)
     model_path = run_dir / model if not Path(model).is_absolute() else Path(model)
     if not model_path.is_file():
         raise RunError(f"{model_path}: not found; run `trainer export {run_dir}` first")
     options, stored_actor_dir = read_options(run_dir)
+    own_actor = actor_dir is None or Path(actor_dir).resolve() == Path(stored_actor_dir).resolve()
     actor_dir = actor_dir or stored_actor_dir
     card = read_card(model_path)
     actor = open_actor(actor_dir)
+    suffix = "" if model == "model.onnx" else "-" + Path(model).stem
+    target = _report_dir(run_dir, actor, own_actor, out_dir, stored_actor_dir, log)
+    claim = claim_output(
+        target,
+        f"report{suffix}",
+        OutputRecord(
+            "trainer eval", actor=actor.name, input_digest=input_identity(actor_dir), options={"model": model}
+        ),
+        paths=[] if target == run_dir else [target / f"report{suffix}.md", target / f"eval{suffix}.json"],
+        overwrite=overwrite,
+    )
     _, val = load_data(actor, actor_dir, options)
     pred, _ = run_onnx(model_path, val.images, desc="eval: validation frames")
     pca_path = run_dir / "pca.npz"
@@ -106,6 +131,7 @@ def evaluate_run(run_dir, actor_dir=None, model: str = "model.onnx", worst: int 
             "model": str(model_path),
             "quantization": card.quantization,
             "actor_dir": str(actor_dir),
+            "actor": actor.name,
             "rmse_definition": "sqrt(mean over frames and animated vertices of squared Euclidean "
             "distance), mm (Laine et al. 2017)",
             "rmse_vs_mean_face": figures["rmse_mm"] / figures["mean_face_rmse_mm"],
@@ -116,8 +142,7 @@ def evaluate_run(run_dir, actor_dir=None, model: str = "model.onnx", worst: int 
     per_frame = metrics.per_frame_rmse_mm(pred, val.vertices, animated)
     mean_face = np.broadcast_to(pca_mean.reshape(1, -1, 3), val.vertices.shape)
     floor = metrics.pca_reconstruction(val.vertices, pca_mean, pca_basis)
-    suffix = "" if model == "model.onnx" else "-" + Path(model).stem
-    plot_dir = run_dir / f"plots{suffix}"  # an int8 evaluation must not overwrite the fp32 figures
+    plot_dir = target / f"plots{suffix}"  # an int8 evaluation must not overwrite the fp32 figures
     paths = {
         "per_frame_rmse": plots.per_frame_error(
             per_frame,
@@ -140,14 +165,15 @@ def evaluate_run(run_dir, actor_dir=None, model: str = "model.onnx", worst: int 
         card.rest, _front_triangles(card.rest, card.triangles), errors, labels, plot_dir / "worst_frames.png"
     )
     figures["plots"] = {k: str(v) for k, v in paths.items()}
-    write_json(run_dir / f"eval{suffix}.json", figures)
+    write_json(target / f"eval{suffix}.json", figures)
     report = _report(run_dir, card, figures, records)
-    with atomic_write(run_dir / f"report{suffix}.md", "w") as fh:
+    with atomic_write(target / f"report{suffix}.md", "w") as fh:
         fh.write(report)
+    claim.complete([FileRecord.of(target, target / name) for name in (f"report{suffix}.md", f"eval{suffix}.json")])
     log(
         f"eval {model_path.name}: val RMSE {figures['rmse_mm']:.3f} mm (mean face {figures['mean_face_rmse_mm']:.3f}, "
         f"PCA floor {figures['pca_floor_rmse_mm']:.3f}) over {figures['frames']} frames; "
-        f"report {run_dir / f'report{suffix}.md'}"
+        f"report {target / f'report{suffix}.md'}"
     )
     return figures
 
@@ -167,11 +193,25 @@ def _front_triangles(rest: np.ndarray, triangles: np.ndarray) -> np.ndarray:
     return tri[facing] if facing.sum() > len(tri) // 4 else tri
 
 
+def _report_dir(run_dir: Path, actor, own_actor: bool, out_dir, stored_actor_dir, log) -> Path:
+    if out_dir is not None:
+        return Path(out_dir)
+    if own_actor:
+        return run_dir
+    target = run_dir / f"eval-{safe_name(actor.name)}"
+    log(
+        f"eval: {actor.path} is not the actor this run trained on ({stored_actor_dir}); its report goes to {target}, "
+        f"the run's own report stays as it is"
+    )
+    return target
+
+
 def _report(run_dir: Path, card: ModelCard, f: dict, records: list[dict]) -> str:
     lines = [
         f"# {run_dir.name}",
         "",
-        f"Model `{f['model']}` ({card.quantization}), actor `{card.actor}`, "
+        f"Model `{f['model']}` ({card.quantization}), actor `{card.actor}`, evaluated on actor `{f['actor']}` "
+        f"(`{f['actor_dir']}`), "
         f"input {card.input_hw[0]}x{card.input_hw[1]}, {card.vertex_count} vertices "
         f"({f['animated_vertices']} animated), {f['frames']} validation frames.",
         "",

@@ -22,6 +22,7 @@ from torch import nn
 
 from common.atomic import commit, fsync_file, partial_path
 from common.errors import FacecapError
+from common.ownership import refuse_existing
 from formats.rig import ActorRig
 from formats.rigsolve import SolveSettings
 from protocol.model_card import ModelCard
@@ -243,10 +244,20 @@ def make_test_model(
 COEFF_STATS_MAX_FRAMES = 4000
 
 
-def export_run(run_dir, actor_dir=None, out_path=None, log=print) -> ModelCard:
-    """model.onnx of a run folder from its checkpoint: card with RMSEs, coefficient statistics, threshold."""
+def check_export_target(run_dir: Path, out_path, overwrite: bool) -> None:
+    if out_path is None or overwrite or not Path(out_path).exists():
+        return
+    if Path(out_path).resolve() == (run_dir / "model.onnx").resolve():
+        return  # the run's own model, made again from its checkpoint
+    refuse_existing(out_path)
+
+
+def export_run(run_dir, actor_dir=None, out_path=None, log=print, overwrite: bool = False) -> ModelCard:
+    """model.onnx of a run folder from its checkpoint: card with RMSEs, coefficient statistics, threshold.
+    An existing out_path other than the run's own model.onnx is replaced only with overwrite."""
     run_dir = Path(run_dir)
     options, stored_actor_dir = read_options(run_dir)
+    check_export_target(run_dir, out_path, overwrite)
     actor_dir = actor_dir or stored_actor_dir
     state = load_checkpoint(run_dir)
     if state is None:

@@ -20,6 +20,7 @@ from tqdm import tqdm
 from common.atomic import atomic_write
 from common.errors import FacecapError
 from common.logs import TextFormatter
+from common.names import safe_name
 from trainer.training.options import TrainOptions
 
 CHECKPOINT_FORMAT = 1
@@ -33,7 +34,7 @@ class RunError(FacecapError, RuntimeError):
 def new_run_dir(runs_dir, actor: str, preset: str) -> Path:
     runs_dir = Path(runs_dir)
     runs_dir.mkdir(parents=True, exist_ok=True)
-    safe_actor = re.sub(r"[^A-Za-z0-9_.-]+", "_", actor) or "actor"
+    safe_actor = safe_name(actor)
     while True:
         numbers = [int(m.group(1)) for p in runs_dir.iterdir() if (m := re.match(r"(\d{5})-", p.name))]
         path = runs_dir / f"{max(numbers, default=-1) + 1:05d}-{safe_actor}-{preset}"

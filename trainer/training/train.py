@@ -23,7 +23,8 @@ import torch
 from tqdm import tqdm
 
 from common.atomic import atomic_write
-from common.errors import FacecapError
+from common.errors import FacecapError, OutputConflict
+from common.ownership import OutputLock, OutputRecord, claim_output, existing_record, input_identity
 from trainer.actordir import load_actor
 from trainer.training.augment import AugmentRanges
 from trainer.training.dataset import (
@@ -165,6 +166,27 @@ def fit(
     if not resume:
         run_dir = new_run_dir(options.runs_dir, actor.name, options.preset)
         write_options(run_dir, options, Path(actor_dir).resolve())
+    with OutputLock(run_dir, "trainer fit"):  # one fit (or resume) of a run folder at a time
+        claim_run(run_dir, actor, actor_dir, options)
+        return _fit_locked(run_dir, actor, actor_dir, options, resume, quiet, evaluate_after)
+
+
+def claim_run(run_dir: Path, actor, actor_dir, options: TrainOptions) -> None:
+    """A run trains on one actor's data: a resume with another actor_dir, or the same one changed since (shots
+    added, replaced), would mix two data sets in one network, so it is refused naming both."""
+    record = OutputRecord("trainer fit", actor=actor.name, input_digest=input_identity(actor_dir))
+    earlier = existing_record(run_dir, "run")
+    if earlier is not None and record.differences(earlier):
+        raise OutputConflict(
+            f"{run_dir}: this run trained on {earlier.describe()}; {actor_dir} is {record.describe()} (they differ "
+            f"in {'; '.join(record.differences(earlier))}); a resume must use the same data: start a new run "
+            f"with `trainer fit {actor_dir}`"
+        )
+    if earlier is None:  # a new run, or one made before runs recorded their data
+        claim_output(run_dir, "run", record).begin()
+
+
+def _fit_locked(run_dir: Path, actor, actor_dir, options: TrainOptions, resume, quiet: bool, evaluate_after: bool):
     log = RunLog(run_dir, quiet=quiet)
     device = pick_device(options.device)
     configure_torch(options, device)
