@@ -243,7 +243,16 @@ def _solve_one(
     pc2_path = out_dir / f"{source.name}.pc2"
     outputs = _output_paths(out_dir, source.name, formats, rig_output)
     result = BatchResult(source.path, source.frame_count, outputs)
-    owned = OwnedCache(out_dir, source.name, model, source.path, source.crop, outputs, overwrite)
+    owned = OwnedCache(
+        out_dir,
+        source.name,
+        model,
+        source.path,
+        source.crop,
+        outputs,
+        overwrite,
+        _result_options(rig_output, vertex_settings),
+    )
     if owned.already_solved():
         log.info(
             "%s: already solved (%d frames in %s); skipping",
@@ -335,6 +344,16 @@ def _solve_one(
     owned.complete(source.frame_count)
     log.info("%s: %d frames -> %s", source.path, source.frame_count, ", ".join(map(str, outputs)))
     return result
+
+
+def _result_options(rig_output: RigOutput | None, vertex_settings: FilterSettings | None) -> dict:
+    """The options besides model, footage and crop that change what a cache holds (compared on a rerun)."""
+    options = {}
+    if vertex_settings is not None and vertex_settings.enabled:
+        options["vertex_filter"] = repr(vertex_settings.groups)
+    if rig_output is not None and rig_output.weight_filter.enabled:
+        options["rig_filter"] = repr(rig_output.weight_filter.groups)
+    return options
 
 
 def _output_paths(out_dir: Path, name: str, formats: list[str], rig_output: RigOutput | None = None) -> list[Path]:

@@ -56,7 +56,17 @@ def output_frame_count(path: Path) -> int:
 class OwnedCache:
     """One input's cache in an output folder, claimed for this model, footage and crop."""
 
-    def __init__(self, out_dir: Path, name: str, model, source_path: Path, crop, outputs: list[Path], overwrite: bool):
+    def __init__(
+        self,
+        out_dir: Path,
+        name: str,
+        model,
+        source_path: Path,
+        crop,
+        outputs: list[Path],
+        overwrite: bool,
+        result_options: dict | None = None,
+    ):
         self.out_dir, self.name, self.outputs = Path(out_dir), name, list(outputs)
         self.pc2_path = self.out_dir / f"{name}.pc2"
         self.frame_bytes = int(model.card.vertex_count) * 12
@@ -65,7 +75,7 @@ class OwnedCache:
             model_sha256=model_identity(model),
             actor=model.card.actor,
             input_digest=input_identity(source_path),
-            options={"crop": ",".join(str(int(v)) for v in crop)},
+            options={"crop": ",".join(str(int(v)) for v in crop), **(result_options or {})},
         )
         journal = [self.pc2_path, *self.outputs]
         self.claim = claim_output(self.out_dir, name, self.record, paths=journal, overwrite=overwrite)
