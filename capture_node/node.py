@@ -160,6 +160,8 @@ class CaptureNode:
             if self.endpoints:  # at start, so an operator wiring up a solver or viewer sees where to connect
                 self.on_event("sockets: " + ", ".join(f"{name} {ep}" for name, ep in self.endpoints.items()))
             self._wait_for_source(source, live, preview)
+            if source.gave_up:
+                raise CaptureError(f"source {built.spec} never delivered a frame: {source.gave_up}", counts)
             if source.ended or self.stop_event.is_set():
                 raise CaptureError(f"source {built.spec} never delivered a frame", counts)
             source_size = tuple(source.size)
@@ -178,6 +180,10 @@ class CaptureNode:
                 frame = source.read(timeout_s=min(0.25, cfg.heartbeat_s))
                 counts.source_failures, counts.reconnects = source.failures, source.reconnects
                 if frame is None:
+                    if source.gave_up:
+                        raise CaptureError(
+                            f"source {built.spec} stopped after {counts.captured} frames: {source.gave_up}", counts
+                        )
                     if source.ended:
                         break
                     if time.monotonic_ns() - last_data_ns >= cfg.heartbeat_s * 1e9:

@@ -29,6 +29,9 @@ from formats.cvfiles import video_capture
 from formats.media import open_frames
 
 STREAM_TIMEOUT_MS = 5000  # a network stream silent this long is treated as lost
+# A file that fails at the same frame this many times in a row is damaged there; retrying cannot help
+# (a live camera is retried for ever: it may be plugged back in).
+RECORDING_TRIES = 3
 LIVE_URL_SCHEMES = ("rtsp://", "rtsps://", "rtmp://", "http://", "https://", "udp://", "tcp://", "srt://")
 
 
@@ -206,7 +209,8 @@ class FileSource(Source):
 
     def _open_media(self):
         if not any(ch in str(self.path) for ch in "*?[") and not os.path.exists(self.path):
-            raise SourceError(f"{self.path}: no such file or directory")
+            # a recording that is not there will not appear by waiting: say so and stop
+            raise SourceConfigError(f"{self.path}: no such file or directory (the recording to play)")
         return open_frames(self.path, fps=self.fps_override)
 
     def open(self, resume_from: int = 0) -> "FileSource":
@@ -563,7 +567,8 @@ class ReconnectingSource:
     """Keeps a source alive: on failure it reports, backs off (0.25 s doubling to 8 s) and reopens.
 
     `read(timeout_s)` returns a SourceFrame, or None when no frame came in time (source lost and being
-    retried); `.ended` is True once a recording has played out. A recording reopens where it stopped.
+    retried); `.ended` is True once a recording has played out. A recording reopens where it stopped, and
+    gives up (`.gave_up` holds why) after RECORDING_TRIES failures in a row at the same frame.
     """
 
     def __init__(
@@ -585,6 +590,9 @@ class ReconnectingSource:
         self._retry_at_ns = 0
         self._backoff_s = self.backoff_min_s
         self._opened_once = False
+        self.gave_up: str | None = None
+        self._tries_here = 0  # failures in a row of a recording at frame `_delivered`
+        self._failed_at = -1
 
     @property
     def ended(self) -> bool:
@@ -634,13 +642,24 @@ class ReconnectingSource:
     def _failed(self, message: str) -> None:
         self.failures += 1
         self.state = "lost"
+        if not self.source.live:
+            self._tries_here = self._tries_here + 1 if self._failed_at == self._delivered else 1
+            self._failed_at = self._delivered
+            if self._tries_here >= RECORDING_TRIES:
+                self._give_up(
+                    f"{message} ({self._tries_here} tries at frame {self._delivered}; the file is damaged there)"
+                )
+                return
         if self.max_failures is not None and self.failures > self.max_failures:
-            self.state = "ended"
-            self._event("ended", f"giving up after {self.failures} failures: {message}")
+            self._give_up(f"giving up after {self.failures} failures: {message}")
             return
         self._retry_at_ns = time.monotonic_ns() + int(self._backoff_s * 1e9)
         self._event("failed", f"{message}; retrying in {self._backoff_s:.2f} s")
         self._backoff_s = min(self._backoff_s * 2, self.backoff_max_s)
+
+    def _give_up(self, message: str) -> None:
+        self.state, self.gave_up = "ended", message
+        self._event("ended", message)
 
     def read(self, timeout_s: float = 0.5) -> SourceFrame | None:
         if self.state == "ended":
@@ -663,6 +682,7 @@ class ReconnectingSource:
             self._event("ended", f"{self.source.spec}: end of recording after {self._delivered} frames")
             return None
         self._delivered += 1
+        self._tries_here = 0
         return frame
 
     def close(self) -> None:

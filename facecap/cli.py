@@ -100,6 +100,12 @@ def run(shoot: Path, roles: tuple[str, ...], logs: Path, log_level: str, log_jso
             f"{shoot}: unknown section(s) {unknown}; expected {sorted(ROLES)} and [shoot]", param_hint="SHOOT.toml"
         )
     chosen = roles or tuple(r for r in ("solver", "recorder", "viewer", "capture") if r in cfg)
+    if not chosen:  # nothing to start: without this the watch loop below waits on no node for ever
+        raise click.BadParameter(
+            f"{shoot}: no node to start; expected one or more sections of {sorted(ROLES)} "
+            "(see facecap/shoot.example.toml)",
+            param_hint="SHOOT.toml",
+        )
     missing = [r for r in chosen if r not in cfg]
     if missing:
         raise click.BadParameter(f"{shoot}: no [{missing[0]}] section for --role {missing[0]}", param_hint="--role")
@@ -158,6 +164,12 @@ def keys(directory: Path, roles: tuple[str, ...]):
     help="Folder for vertices.pc2, mesh.obj, stream.fcrec and frames.json.",
 )
 @click.option("--encoding", type=click.Choice(["f32", "f16", "pca"]), default="f32", help="Topic to record.")
+@click.option(
+    "--timeout-s",
+    type=click.FloatRange(min=0.1),
+    default=60.0,
+    help="How long to wait for the solver's describe answer on --control before giving up (exit 5).",
+)
 @click.option("--frames", type=click.IntRange(min=1), default=None, help="Stop after N frames.")
 @click.option(
     "--idle-stop-s",
@@ -182,7 +194,17 @@ def keys(directory: Path, roles: tuple[str, ...]):
 @log_options
 @config_option()
 def record(
-    connect, control, out_dir, encoding, frames, idle_stop_s, curve_secret, curve_server_key, log_level, log_json
+    connect,
+    control,
+    out_dir,
+    encoding,
+    timeout_s,
+    frames,
+    idle_stop_s,
+    curve_secret,
+    curve_server_key,
+    log_level,
+    log_json,
 ):
     """Record a solver's vertex stream losslessly to a PC2 point cache (+ template OBJ and raw stream)."""
     setup_logging("recorder", log_level, log_json)
@@ -199,6 +221,7 @@ def record(
             encoding=encoding,
             frames=frames,
             idle_stop_s=idle_stop_s,
+            describe_timeout_s=timeout_s,
             curve=curve,
             progress=bar,
         )

@@ -7,6 +7,7 @@ solver's files. A crash leaves `*.partial` files, never a cache that looks compl
 
 import contextlib
 import json
+import logging
 import signal
 import threading
 import time
@@ -23,6 +24,9 @@ from protocol import DescribeReply, VertexFrame
 from protocol.recording import RecordingWriter
 from protocol.sockets import ControlClient, ControlTimeout, Subscriber
 from protocol.vertices import decode_vertices
+
+log = logging.getLogger(__name__)
+WAIT_NOTE_S = 10.0  # how often a recorder still waiting for its peer says so
 
 
 class RecorderError(OutputError, OSError):
@@ -46,11 +50,16 @@ class RecorderResult:
 def describe_solver(control: str, timeout_s: float, curve=None) -> DescribeReply:
     """Ask until the solver answers (it may still be loading its model) or timeout_s passes."""
     deadline = time.monotonic() + timeout_s
+    log.info("waiting for the solver's describe answer at %s (up to %g s)", control, timeout_s)
+    next_note = time.monotonic() + WAIT_NOTE_S
     with ControlClient(control, timeout_ms=1000, curve=curve) as client:
         while True:
             try:
                 return client.describe()
             except ControlTimeout:
+                if time.monotonic() >= next_note:
+                    log.info("still waiting for the solver at %s (%.0f s left)", control, deadline - time.monotonic())
+                    next_note += WAIT_NOTE_S
                 if time.monotonic() > deadline:
                     raise ControlTimeout(
                         f"{control}: no describe answer within {timeout_s:g} s; is the solver running?"
@@ -72,8 +81,8 @@ def record_stream(
 ) -> RecorderResult:
     """Record until `frames` frames arrived, no data came for idle_stop_s after the first, or SIGINT/SIGTERM."""
     out_dir = Path(out_dir)
+    describe = describe_solver(control, describe_timeout_s, curve)  # before any folder: no solver, no trace
     out_dir.mkdir(parents=True, exist_ok=True)
-    describe = describe_solver(control, describe_timeout_s, curve)
     vertex_count = describe.rest.shape[0]
     try:
         write_obj(
@@ -104,11 +113,17 @@ def record_stream(
     topic = f"verts/{encoding}"
     last_data_s = None
     finished = False
+    next_note_s = time.monotonic() + WAIT_NOTE_S
     try:
         with Subscriber(connect, topics=[topic], latest_only=False, curve=curve) as sub:
             while not stop["now"] and (frames is None or len(seqs) < frames):
                 got = sub.recv_with_bytes(timeout_ms=200)
                 now_s = time.monotonic()
+                if got is None and last_data_s is None and now_s >= next_note_s:
+                    log.info(
+                        "waiting for the first %s frame on %s; is a capture node feeding the solver?", topic, connect
+                    )
+                    next_note_s = now_s + WAIT_NOTE_S
                 if got is None:
                     if idle_stop_s is not None and last_data_s is not None and now_s - last_data_s > idle_stop_s:
                         break
