@@ -143,6 +143,12 @@ def main():
 )
 @click.option("--heartbeat-s", type=click.FloatRange(min=0.05), default=1.0, help="Heartbeat period when idle.")
 @click.option(
+    "--source-wait-s",
+    type=click.FloatRange(min=0),
+    default=30.0,
+    help="Give up when a recording (file or image folder; not a live camera) is still missing after this long.",
+)
+@click.option(
     "--curve-secret",
     type=click.Path(dir_okay=False),
     default=None,
@@ -182,6 +188,7 @@ def run_command(
     segment_frames,
     drain_s,
     heartbeat_s,
+    source_wait_s,
     curve_secret,
     curve_clients,
     progress,
@@ -224,6 +231,7 @@ def run_command(
         frames=frames,
         timecode=timecode,
         heartbeat_s=heartbeat_s,
+        source_wait_s=source_wait_s,
         drain_s=drain_s,
         segment_frames=segment_frames,
         curve=curve,

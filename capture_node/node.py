@@ -66,6 +66,7 @@ class CaptureConfig:
     segment_frames: int = 900
     backoff_s: tuple[float, float] = (0.25, 8.0)
     max_source_failures: int | None = None
+    source_wait_s: float | None = 30.0  # a recording still missing after this long is given up (cameras: never)
     curve: object = None  # protocol.curve.CurveServer: encrypt and authenticate every bound socket
 
 
@@ -136,7 +137,11 @@ class CaptureNode:
             )
         )
         source = ReconnectingSource(
-            built, on_event=self._source_event, backoff_s=cfg.backoff_s, max_failures=cfg.max_source_failures
+            built,
+            on_event=self._source_event,
+            backoff_s=cfg.backoff_s,
+            max_failures=cfg.max_source_failures,
+            missing_timeout_s=cfg.source_wait_s,
         )
         t_start = time.monotonic()
         failure: Exception | None = None

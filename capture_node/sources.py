@@ -29,14 +29,20 @@ from formats.cvfiles import video_capture
 from formats.media import open_frames
 
 STREAM_TIMEOUT_MS = 5000  # a network stream silent this long is treated as lost
-# A file that fails at the same frame this many times in a row is damaged there; retrying cannot help
-# (a live camera is retried for ever: it may be plugged back in).
+# A file that fails at the same frame this many times in a row, and has not changed for this long, is
+# damaged there; retrying cannot help. (A file still being written changes; a live camera is retried for
+# ever: it may be plugged back in.)
 RECORDING_TRIES = 3
+RECORDING_STABLE_S = 2.0
 LIVE_URL_SCHEMES = ("rtsp://", "rtsps://", "rtmp://", "http://", "https://", "udp://", "tcp://", "srt://")
 
 
 class SourceError(FacecapError, RuntimeError):
     """The source failed or disappeared; retrying may help (a camera unplugged, a stream dropped)."""
+
+
+class SourceMissing(SourceError):
+    """A recording that is not there (yet): waited for, for a bounded time (it may still be copying)."""
 
 
 class SourceConfigError(FacecapError, ValueError):
@@ -110,6 +116,10 @@ class Source(abc.ABC):
 
     @abc.abstractmethod
     def close(self) -> None: ...
+
+    def fingerprint(self):
+        """Something that changes while a recording's file is still being written (None: not a file)."""
+        return None
 
     def describe(self) -> str:
         size = "?" if self._size is None else f"{self._size[0]}x{self._size[1]}"
@@ -207,10 +217,16 @@ class FileSource(Source):
         self._frames = None
         self._index = 0
 
+    def fingerprint(self):
+        try:
+            stat = os.stat(self.path)
+        except (OSError, ValueError):
+            return None
+        return stat.st_size, stat.st_mtime_ns
+
     def _open_media(self):
         if not any(ch in str(self.path) for ch in "*?[") and not os.path.exists(self.path):
-            # a recording that is not there will not appear by waiting: say so and stop
-            raise SourceConfigError(f"{self.path}: no such file or directory (the recording to play)")
+            raise SourceMissing(f"{self.path}: no such file or directory yet")
         return open_frames(self.path, fps=self.fps_override)
 
     def open(self, resume_from: int = 0) -> "FileSource":
@@ -488,6 +504,9 @@ class RotatedSource(Source):
             frame.image = cv2.rotate(frame.image, self._CODES[self.degrees])
         return frame
 
+    def fingerprint(self):
+        return self.inner.fingerprint()
+
     def close(self) -> None:
         self.inner.close()
 
@@ -577,8 +596,11 @@ class ReconnectingSource:
         on_event: Callable[[SourceEvent], None] | None = None,
         backoff_s: tuple[float, float] = (0.25, 8.0),
         max_failures: int | None = None,
+        missing_timeout_s: float | None = None,
     ):
         self.source = source
+        self.missing_timeout_s = missing_timeout_s
+        self._missing_since_ns: int | None = None
         self.on_event = on_event or (lambda event: None)
         self.backoff_min_s, self.backoff_max_s = backoff_s
         self.max_failures = max_failures
@@ -593,6 +615,8 @@ class ReconnectingSource:
         self.gave_up: str | None = None
         self._tries_here = 0  # failures in a row of a recording at frame `_delivered`
         self._failed_at = -1
+        self._failed_fingerprint = None
+        self._stable_since_ns = 0
 
     @property
     def ended(self) -> bool:
@@ -628,9 +652,13 @@ class ReconnectingSource:
         try:
             resume = 0 if self.source.live else self._delivered
             self.source.open(resume_from=resume)
+        except SourceMissing as error:
+            self._missing(str(error))
+            return False
         except SourceError as error:
             self._failed(str(error))
             return False
+        self._missing_since_ns = None
         if self._opened_once:
             self.reconnects += 1
         self._opened_once = True
@@ -643,9 +671,14 @@ class ReconnectingSource:
         self.failures += 1
         self.state = "lost"
         if not self.source.live:
+            # A file still growing (being copied, written) is not damaged yet: only a stable one uses up tries.
+            fingerprint, now_ns = self.source.fingerprint(), time.monotonic_ns()
+            if fingerprint != self._failed_fingerprint:
+                self._stable_since_ns = now_ns
             self._tries_here = self._tries_here + 1 if self._failed_at == self._delivered else 1
-            self._failed_at = self._delivered
-            if self._tries_here >= RECORDING_TRIES:
+            self._failed_at, self._failed_fingerprint = self._delivered, fingerprint
+            stable_s = (now_ns - self._stable_since_ns) / 1e9
+            if self._tries_here >= RECORDING_TRIES and stable_s >= RECORDING_STABLE_S:
                 self._give_up(
                     f"{message} ({self._tries_here} tries at frame {self._delivered}; the file is damaged there)"
                 )
@@ -655,6 +688,23 @@ class ReconnectingSource:
             return
         self._retry_at_ns = time.monotonic_ns() + int(self._backoff_s * 1e9)
         self._event("failed", f"{message}; retrying in {self._backoff_s:.2f} s")
+        self._backoff_s = min(self._backoff_s * 2, self.backoff_max_s)
+
+    def _missing(self, message: str) -> None:
+        """A recording not there yet: wait for it (with back-off) until missing_timeout_s has passed."""
+        now_ns = time.monotonic_ns()
+        self._missing_since_ns = self._missing_since_ns or now_ns
+        waited_s = (now_ns - self._missing_since_ns) / 1e9
+        if self.missing_timeout_s is not None and waited_s >= self.missing_timeout_s:
+            self.failures += 1
+            self._give_up(f"{message}; waited {waited_s:.1f} s for it to appear")
+            return
+        limit = "" if self.missing_timeout_s is None else f" (up to {self.missing_timeout_s:g} s)"
+        if waited_s == 0:
+            self._event("failed", f"{message}; waiting for it to appear{limit}")
+        self.failures += 1
+        self.state = "lost"
+        self._retry_at_ns = now_ns + int(self._backoff_s * 1e9)
         self._backoff_s = min(self._backoff_s * 2, self.backoff_max_s)
 
     def _give_up(self, message: str) -> None:

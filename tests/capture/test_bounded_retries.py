@@ -4,6 +4,7 @@ Each run is a real `capture-node run` process under a timeout: before the fix th
 """
 
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -18,7 +19,7 @@ REPO = Path(__file__).resolve().parents[2]
 TIMEOUT_S = 60  # far beyond the few seconds of back-off a bounded retry takes
 
 
-def capture_run(source: str, take: Path) -> subprocess.CompletedProcess:
+def capture_run(source: str, take: Path, *extra: str) -> subprocess.CompletedProcess:
     command = [
         sys.executable,
         "-m",
@@ -38,6 +39,7 @@ def capture_run(source: str, take: Path) -> subprocess.CompletedProcess:
         "--preview",
         "",
         "--no-progress",
+        *extra,
     ]
     env = {**os.environ, "PYTHONPATH": str(REPO)}
     return subprocess.run(command, cwd=REPO, env=env, capture_output=True, text=True, timeout=TIMEOUT_S)
@@ -54,8 +56,12 @@ def test_truncated_video_gives_up_naming_the_file_and_frame(tmp_path):
     video = truncated_video(tmp_path)
     result = capture_run(str(video), tmp_path / "take")
     assert result.returncode == 3, result.stderr[-2000:]
-    assert "cut.mkv" in result.stderr and f"{RECORDING_TRIES} tries at frame" in result.stderr, result.stderr[-2000:]
-    assert result.stderr.count("retrying in") == RECORDING_TRIES - 1
+    given_up = re.search(
+        r"cut\.mkv, frame (\d+): truncated or damaged video.*\((\d+) tries at frame (\d+);", result.stderr
+    )
+    assert given_up, result.stderr[-2000:]
+    frame, tries, at = (int(g) for g in given_up.groups())
+    assert frame == at and tries >= RECORDING_TRIES and result.stderr.count("retrying in") == tries - 1
     reader = TakeReader(tmp_path / "take")  # what was decoded before the damage is kept, closed
     assert reader.state == "closed" and 0 < reader.frame_count < 30
     assert [f.header.seq for f in reader] == list(range(reader.frame_count))
@@ -71,11 +77,13 @@ def test_corrupt_png_in_an_image_sequence_gives_up(tmp_path, bad_index):
     assert bad.name in result.stderr and f"tries at frame {bad_index}" in result.stderr, result.stderr[-2000:]
 
 
-def test_missing_recording_is_refused_at_once(tmp_path):
-    result = capture_run(f"images:{tmp_path / 'nonexistent'}", tmp_path / "take")
-    assert result.returncode == 1, result.stderr[-2000:]
-    assert "nonexistent: no such file or directory" in result.stderr
-    assert "retrying" not in result.stderr
+def test_missing_recording_is_waited_for_saying_so_then_given_up(tmp_path):
+    missing = tmp_path / "nonexistent"
+    result = capture_run(f"images:{missing}", tmp_path / "take", "--source-wait-s", "1")
+    assert result.returncode == 3, result.stderr[-2000:]
+    assert f"{missing}: no such file or directory yet; waiting for it to appear (up to 1 s)" in result.stderr
+    assert "never delivered a frame" in result.stderr and "s for it to appear" in result.stderr
+    assert not (tmp_path / "take").exists()
 
 
 def test_a_recording_that_fails_once_is_reopened_where_it_stopped(tmp_path):
