@@ -700,11 +700,10 @@ class ReconnectingSource:
             self._give_up(f"{message}; waited {waited_s:.1f} s for it to appear")
             return
         limit = "" if self.missing_timeout_s is None else f" (up to {self.missing_timeout_s:g} s)"
-        if waited_s == 0:
-            self._event("failed", f"{message}; waiting for it to appear{limit}")
         self.failures += 1
         self.state = "lost"
         self._retry_at_ns = now_ns + int(self._backoff_s * 1e9)
+        self._event("failed", f"{message}; waiting for it to appear{limit}; retrying in {self._backoff_s:.2f} s")
         self._backoff_s = min(self._backoff_s * 2, self.backoff_max_s)
 
     def _give_up(self, message: str) -> None:
