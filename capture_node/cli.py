@@ -21,7 +21,9 @@ import click
 from tqdm import tqdm
 from tqdm.contrib.logging import logging_redirect_tqdm
 
+from capture_node.control import start_control
 from capture_node.crop import check_against_source, crop_picture, resolve_crop
+from capture_node.ltc import LtcClock, LtcReader
 from capture_node.node import (
     DEFAULT_LOSSLESS,
     DEFAULT_PREVIEW,
@@ -30,12 +32,17 @@ from capture_node.node import (
     CaptureError,
     CaptureNode,
 )
+from capture_node.osc import DEFAULT_OSC_HOST, OscRemote
+from capture_node.set_cli import record_command, takes_command
 from capture_node.sources import SOURCE_SPEC_HELP, SourceError, open_source
+from capture_node.takes import DayTakes
 from capture_node.timing import TimecodeSettings, parse_rate
 from common.cli import CONTEXT, Command, Group, Size, config_option, log_options, setup_logging
 from formats.png import write_png
 from formats.take import TakeReader
 from protocol.curve import CurveServer
+from protocol.fields import check_token
+from protocol.sockets import CAPTURE_CONTROL_ENDPOINT
 
 log = logging.getLogger("capture_node")
 
@@ -108,6 +115,36 @@ def main():
     help=f"Also PUSH every frame in order for an offline solver, e.g. {DEFAULT_LOSSLESS}.",
 )
 @click.option("--take", type=click.Path(file_okay=False), default=None, help="Record a take into this new directory.")
+@click.option(
+    "--day-dir",
+    type=click.Path(file_okay=False),
+    default=None,
+    help="Run all day: record DAY_DIR/<slate>_<take>/ on command (--control, --osc-port) with a take log.",
+)
+@click.option(
+    "--control",
+    default=CAPTURE_CONTROL_ENDPOINT,
+    metavar="ENDPOINT",
+    help="Record control REP socket (req.record.*) with --day-dir ('' = off).",
+)
+@click.option(
+    "--osc-port",
+    type=click.IntRange(0, 65535),
+    default=None,
+    help="With --day-dir: also take Live Link Face's OSC remote commands on this UDP port (0 = any free one).",
+)
+@click.option(
+    "--osc-host",
+    default=DEFAULT_OSC_HOST,
+    help="Address the OSC port binds to; OSC has no authentication, reach other machines through --control.",
+)
+@click.option("--subject", default=None, help="The actor this head-cam serves: hdr.subj of every frame.")
+@click.option(
+    "--min-free-mb",
+    type=click.IntRange(min=0),
+    default=256,
+    help="Refuse to start a take with less free disk space (MiB).",
+)
 @click.option("--raw/--no-raw", default=False, help="Record the raw source frames in the take too.")
 @click.option("--realtime/--fast", default=True, help="Play recordings at their frame rate, or as fast as possible.")
 @click.option(
@@ -119,9 +156,16 @@ def main():
 @click.option(
     "--timecode",
     "tc_mode",
-    type=click.Choice(["clock", "start"]),
+    type=click.Choice(["clock", "start", "ltc"]),
     default="clock",
-    help="SMPTE timecode from the host's clock (time of day), or from --tc-start.",
+    help="SMPTE timecode from the host's clock (time of day), from --tc-start, or from LTC (--ltc).",
+)
+@click.option(
+    "--ltc",
+    "ltc_input",
+    default=None,
+    metavar="WAV|audio:[DEVICE]",
+    help="LTC input for --timecode ltc: a WAV file (played in real time) or an audio input (docs/TIMECODE.md).",
 )
 @click.option("--tc-start", default=None, metavar="HH:MM:SS:FF", help="Start timecode (';' before FF = drop-frame).")
 @click.option(
@@ -178,10 +222,17 @@ def run_command(
     preview_width,
     lossless,
     take,
+    day_dir,
+    control,
+    osc_port,
+    osc_host,
+    subject,
+    min_free_mb,
     raw,
     realtime,
     frames,
     tc_mode,
+    ltc_input,
     tc_start,
     tc_rate,
     drop_frame,
@@ -198,11 +249,20 @@ def run_command(
     """Capture: source -> preprocess -> take + solver + preview, logging frames captured/published/recorded."""
     setup_logging("capture", log_level, log_json)
     try:
+        rate = None if tc_rate == "source" else parse_rate(tc_rate)
+        ltc_clock = None
+        if tc_mode == "ltc" or ltc_input:
+            if not (tc_mode == "ltc" and ltc_input and rate) or tc_start:
+                raise click.UsageError(
+                    "LTC timecode needs --timecode ltc, --ltc INPUT and the code's --tc-rate (and no --tc-start)"
+                )
+            ltc_clock = LtcClock(rate, drop_frame)
         timecode = TimecodeSettings(
             mode="start" if tc_start else tc_mode,
             start=tc_start,
             drop_frame=drop_frame,
-            rate=None if tc_rate == "source" else parse_rate(tc_rate),
+            rate=rate,
+            ltc=ltc_clock,
         )
     except ValueError as error:  # ProtocolError is one: a malformed --tc-start or --tc-rate
         raise click.BadParameter(str(error)) from None
@@ -211,6 +271,18 @@ def run_command(
         if not (curve_secret and curve_clients):
             raise click.UsageError("CURVE needs both --curve-secret and --curve-clients")
         curve = CurveServer.from_files(curve_secret, curve_clients)
+    if take and day_dir:
+        raise click.UsageError("--take records one take, --day-dir takes on command: give one of them")
+    if subject is not None:
+        try:
+            check_token(subject, "--subject")
+        except ValueError as error:
+            raise click.BadParameter(str(error), param_hint="--subject") from None
+    takes = None
+    if day_dir:
+        takes = DayTakes(
+            day_dir, subject, model=model, source=source, min_free_bytes=min_free_mb * 2**20, on_event=log.info
+        )
     config = CaptureConfig(
         source=source,
         realtime=realtime,
@@ -235,6 +307,8 @@ def run_command(
         drain_s=drain_s,
         segment_frames=segment_frames,
         curve=curve,
+        takes=takes,
+        subject=subject,
     )
     bar = tqdm(total=frames, unit="frame", dynamic_ncols=True, file=sys.stderr, mininterval=0.5) if progress else None
 
@@ -247,6 +321,25 @@ def run_command(
             )
 
     node = CaptureNode(config, on_event=log.info, on_frame=on_frame)
+    servers = []
+    if ltc_clock is not None:
+        servers.append(LtcReader(ltc_clock, ltc_input, on_event=log.info).start())
+    if takes is not None and control:
+        servers.append(start_control(takes, control, curve=curve, subject=subject))
+        node.endpoints["control"] = servers[-1].endpoint
+        log.info("record control on %s (day directory %s)", servers[-1].endpoint, day_dir)
+    if takes is not None and osc_port is not None:
+        try:
+            servers.append(OscRemote(takes, osc_host, osc_port).start())
+        except OSError as error:
+            for server in servers:
+                server.close()
+            raise click.BadParameter(
+                f"cannot bind OSC {osc_host}:{osc_port}: {error}", param_hint="--osc-port"
+            ) from None
+        log.info("OSC remote on %s:%d", *servers[-1].address)
+    elif osc_port is not None:
+        raise click.UsageError("--osc-port drives takes of a --day-dir run; give --day-dir")
     stop = threading.Event()
 
     def request_stop(signum, _frame):
@@ -264,6 +357,8 @@ def run_command(
     except CaptureError as error:  # stopped part-way: the take is closed; report what was done, then exit 3
         counts, failure = error.counts, error
     finally:
+        for server in servers:
+            server.close()
         if bar is not None:
             final = node.counts
             bar.set_postfix_str(f"pub {final.published} rec {final.recorded} push {final.pushed}", refresh=False)
@@ -353,6 +448,9 @@ def list_sources_command():
     except ImportError:
         click.echo("(depthai not installed: OAK cameras not listed)")
 
+
+main.add_command(takes_command)
+main.add_command(record_command)
 
 if __name__ == "__main__":
     main()
