@@ -194,15 +194,10 @@ class OpenCVVideo(FrameSource):
             yield frame
 
     def verify(self, progress=None) -> int:
+        count = verify_decoding(self.path, self.frame_count, progress)
         self._cap.set(cv2.CAP_PROP_POS_FRAMES, 0)
         self._next = 0
-        for index in range(self.frame_count):
-            if not self._cap.grab():  # decodes the frame; retrieve() would only add the colour conversion
-                raise _truncated(self, index)
-            self._next += 1
-            if progress is not None:
-                progress(1)
-        return self.frame_count
+        return count
 
     def close(self):
         if self._cap is not None:
@@ -262,10 +257,56 @@ class PyAVVideo(FrameSource):
             raise MediaError(self.path, f"decode failed: {exc}", index) from None
         raise _truncated(self, index)
 
+    def verify(self, progress=None) -> int:
+        return verify_decoding(self.path, self.frame_count, progress)
+
     def close(self):
         if getattr(self, "_container", None) is not None:
             self._container.close()
             self._container = None
+
+
+def verify_decoding(path, frame_count: int, progress=None) -> int:
+    """Decode every frame of a video and fail on any error the decoder reports; returns the frame count.
+
+    Decoders conceal damage rather than fail: a flipped byte in an FFV1 slice is logged as "slice CRC
+    mismatch" and the frame comes back patched from its neighbour (measured: frames 13-24 off by up to
+    119 grey levels, no error from OpenCV). OpenCV's FFmpeg keeps those log lines to itself, so the check
+    decodes through PyAV, whose FFmpeg log lines can be captured, and treats every error line as damage.
+    """
+    previous = av.logging.get_level()
+    av.logging.set_level(av.logging.ERROR)
+    index = 0
+    try:
+        with av.logging.Capture(local=False) as logs, av.open(str(path)) as container:
+            stream = container.streams.video[0]
+            stream.thread_type = "SLICE"  # frames decode in order, so an error belongs to the frame being decoded
+            try:
+                for _ in container.decode(stream):
+                    if logs or index == frame_count:  # frames past the declared count were never checked either
+                        break
+                    index += 1
+                    if progress is not None:
+                        progress(1)
+            except av.error.FFmpegError as exc:
+                raise MediaError(path, f"decode failed: {exc}", index) from None
+            if logs:
+                message = " ".join(text.strip() for _, _, text in logs[:2])
+                raise MediaError(
+                    path, f"damaged video: the decoder reports {message!r}; re-copy or re-export it", index
+                )
+    except (av.error.FFmpegError, OSError, IndexError) as exc:
+        raise MediaError(path, f"PyAV cannot decode this video: {exc}") from None
+    finally:
+        av.logging.set_level(previous)
+    if index != frame_count:
+        raise MediaError(
+            path,
+            f"truncated or damaged video: decoding stopped at frame {index} but the container declares "
+            f"{frame_count} frames",
+            index,
+        )
+    return index
 
 
 def _truncated(source: FrameSource, index: int) -> MediaError:

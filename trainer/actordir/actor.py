@@ -110,9 +110,9 @@ class Actor:
         raise KeyError(f"{self.path}: no shot named {name!r} (have: {', '.join(s.name for s in self.shots)})")
 
 
-def load_actor(path, decode: str = "ends") -> Actor:
+def load_actor(path, decode: str = "ends", progress: Callable[[int], None] | None = None) -> Actor:
     """Validate and open an actor_dir; raises ActorDirError with every problem (see check_actor)."""
-    actor, problems = _inspect(Path(path), decode=decode, progress=None)
+    actor, problems = _inspect(Path(path), decode=decode, progress=progress)
     if problems:
         raise ActorDirError(path, problems)
     return actor

@@ -13,6 +13,7 @@ a half-written cache file under its final name.
 import hashlib
 import inspect
 import json
+import logging
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -23,12 +24,21 @@ import torch
 from tqdm import tqdm
 
 from common.atomic import commit, partial_path
+from common.errors import FacecapError
 from formats import preprocess as preprocess_module
 from formats.preprocess import preprocess
 from trainer.training.augment import AugmentRanges, augment, sample_rng
 from trainer.training.schedule import augmentation_strength
 
 CACHE_FORMAT = 1
+log = logging.getLogger(__name__)
+
+
+class FrameCacheError(FacecapError, ValueError):
+    """Frames that cannot be cached as the actor declares them; the message names the file."""
+
+    def __init__(self, message: str, shot: str | None = None):
+        super().__init__(message if shot is None else f"shot {shot}: {message}")
 
 
 @dataclass
@@ -100,15 +110,33 @@ def load_split(actor, actor_dir, shots, out_hw: tuple[int, int], cache_dir=None,
     path = cache_dir / f"{actor.name}-{split}-{out_hw[0]}x{out_hw[1]}-{cache_key(actor_dir, shots, crop, out_hw)}.npy"
     if not path.is_file():
         _build_cache(path, actor, shots, counts, out_hw, split)
-    images = np.load(path, mmap_mode="r")
+    images = _open_cache(path, (int(sum(counts)), *out_hw))
+    if images is None:  # derived data damaged after it was written (a cut copy, a full disk elsewhere): remake it
+        log.warning("frame cache %s is damaged or of another shape; rebuilding it", path)
+        path.unlink()
+        _build_cache(path, actor, shots, counts, out_hw, split)
+        images = _open_cache(path, (int(sum(counts)), *out_hw))
     vertices = (
         np.concatenate([np.asarray(s.vertices(), np.float32) for s in shots])
         if shots
         else np.zeros((0, len(actor.template.vertices), 3), np.float32)
     )
-    if len(images) != len(vertices):
-        raise ValueError(f"{actor_dir}: {split} split has {len(images)} frames but {len(vertices)} meshes")
+    if images is None or len(images) != len(vertices):
+        raise FrameCacheError(
+            f"{path}: the {split} frame cache does not match the {len(vertices)} meshes of {actor_dir}"
+        )
     return FrameSet(images, vertices, [s.name for s in shots], starts)
+
+
+def _open_cache(path: Path, shape: tuple) -> np.ndarray | None:
+    """The cache entry memory-mapped, or None when it is not a whole uint8 array of `shape`."""
+    try:
+        images = np.load(path, mmap_mode="r")
+    except (ValueError, OSError, EOFError):
+        return None
+    if images.dtype != np.uint8 or images.shape != shape:
+        return None
+    return images
 
 
 def _build_cache(path: Path, actor, shots, counts, out_hw, split) -> None:
@@ -132,7 +160,10 @@ def _build_cache(path: Path, actor, shots, counts, out_hw, split) -> None:
                 finally:
                     source.close()
                 if seen != count:
-                    raise ValueError(f"shot {shot.name}: video gave {seen} frames, shot.toml/meshes say {count}")
+                    raise FrameCacheError(
+                        f"{getattr(shot, 'frames_path', 'frames')}: gave {seen} frames, shot.toml/meshes say {count}",
+                        shot=shot.name,
+                    )
         out.flush()
         del out
         commit(tmp, path)

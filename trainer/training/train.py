@@ -25,6 +25,7 @@ from tqdm import tqdm
 from common.atomic import atomic_write
 from common.errors import FacecapError
 from trainer.actordir import load_actor
+from trainer.actordir.actor import count_frames_to_decode
 from trainer.training.augment import AugmentRanges
 from trainer.training.dataset import (
     EpochSampler,
@@ -78,8 +79,13 @@ def configure_torch(options: TrainOptions, device: torch.device) -> None:
 
 
 def open_actor(actor_dir):
-    """load_actor with its full problem list (ActorDirError) before any training work starts."""
-    return load_actor(actor_dir)
+    """load_actor with its full problem list (ActorDirError) before any training work starts.
+
+    The same checks as `trainer check` (every frame decoded, checksums compared): fit refuses what check refuses.
+    """
+    total = count_frames_to_decode(actor_dir)
+    with tqdm(total=total, desc="checking frames", unit="frame", disable=total == 0, dynamic_ncols=True) as bar:
+        return load_actor(actor_dir, decode="all", progress=bar.update)
 
 
 def load_data(actor, actor_dir, options: TrainOptions) -> tuple[FrameSet, FrameSet]:
@@ -162,17 +168,17 @@ def fit(
     elif options is None or actor_dir is None:
         raise FitError("fit needs an actor_dir and options (or resume=run_dir)")
     actor = open_actor(actor_dir)  # raises ActorDirError with every problem before anything is written
+    device = pick_device(options.device)
+    train, val = load_data(actor, actor_dir, options)  # every frame read before a run folder exists
     if not resume:
         run_dir = new_run_dir(options.runs_dir, actor.name, options.preset)
         write_options(run_dir, options, Path(actor_dir).resolve())
     log = RunLog(run_dir, quiet=quiet)
-    device = pick_device(options.device)
     configure_torch(options, device)
     log(
         f"{'resuming' if resume else 'starting'} run {run_dir} on {device} ({torch.get_num_threads()} threads): "
         f"actor {actor.name}, preset {options.preset}"
     )
-    train, val = load_data(actor, actor_dir, options)
     log(
         f"{len(train)} training frames ({len(actor.train_shots)} shots), {len(val)} validation frames "
         f"({len(actor.val_shots)} shots), input {options.input_hw[0]}x{options.input_hw[1]}"
