@@ -204,8 +204,13 @@ def _read_sidecar(sidecar: Path, vertex_count: int):
     except (tomllib.TOMLDecodeError, OSError) as exc:
         raise MeshError(f"{sidecar}: bad TOML: {exc}") from None
     declared = data.get("vertex_count", vertex_count)
+    if isinstance(declared, bool) or not isinstance(declared, int):
+        raise MeshError(f"{sidecar}, field vertex_count: expected an integer, got {declared!r}")
     if declared != vertex_count:
         raise MeshError(f"{sidecar}, field vertex_count: says {declared} but the OBJ has {vertex_count} vertices")
+    for table in ("animated", "regions"):
+        if not isinstance(data.get(table, {}), dict):
+            raise MeshError(f"{sidecar}, field {table}: expected a table ([{table}]), got {data[table]!r}")
     mask = None
     animated = data.get("animated", {})
     if "vertices" in animated:

@@ -200,9 +200,13 @@ def read_npy(path, mmap: bool = True) -> np.ndarray:
     """Load a .npy (memory-mapped read-only by default); raises PointCacheError naming the file."""
     path = Path(path)
     try:
-        return np.load(path, mmap_mode="r" if mmap else None, allow_pickle=False)
+        loaded = np.load(path, mmap_mode="r" if mmap else None, allow_pickle=False)
     except (ValueError, OSError, EOFError) as exc:
         raise PointCacheError(f"{path}: unreadable or truncated .npy: {exc}") from None
+    if not isinstance(loaded, np.ndarray):  # np.load opens an .npz archive whatever the file is called
+        loaded.close()
+        raise PointCacheError(f"{path}: an .npz archive saved under a .npy name; expected one array (numpy.save)")
+    return loaded
 
 
 def write_npy(path, array) -> None:

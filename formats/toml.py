@@ -80,6 +80,14 @@ def write_toml(path, data: dict, header_comment: str = "") -> None:
 
 
 def read_toml(path) -> dict:
-    """Parse a TOML file; raises tomllib.TOMLDecodeError or OSError for the caller to report."""
+    """Parse a TOML file; raises tomllib.TOMLDecodeError (also for text that is not UTF-8) or OSError."""
     with open(path, "rb") as fh:
-        return tomllib.load(fh)
+        data = fh.read()
+    try:
+        text = data.decode("utf-8")
+    except UnicodeDecodeError as error:
+        line = data.count(b"\n", 0, error.start) + 1
+        raise tomllib.TOMLDecodeError(
+            f"not UTF-8 text: byte 0x{data[error.start]:02x} on line {line}; TOML files must be saved as UTF-8"
+        ) from None
+    return tomllib.loads(text)

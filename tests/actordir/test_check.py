@@ -319,7 +319,9 @@ def test_checksums_catch_damage_that_decoders_accept(checksummed_actor_dir):
     data[len(data) // 2] ^= 0xFF  # one flipped byte inside the coded frames
     video.write_bytes(bytes(data))
     problems = check_actor(actor_dir)
+    # the decoder's own report (a slice CRC mismatch, formats.media.verify_decoding) and the digest both see it
     assert [(p.code, p.file, p.field) for p in problems] == [
-        ("checksum_mismatch", "shots/scene_01/video.mkv", "sha256.video.mkv")
+        ("truncated_video", "shots/scene_01/video.mkv", None),
+        ("checksum_mismatch", "shots/scene_01/video.mkv", "sha256.video.mkv"),
     ]
     assert check_actor(actor_dir, decode="ends") == []  # hashing is part of the thorough check only

@@ -62,7 +62,7 @@ def test_a_flipped_byte_in_ffv1_is_damage_for_check_and_fit(actor_dir, tmp_path)
         assert len(list(source)) == source.frame_count
     (problem,) = check_actor(actor_dir)
     assert problem.shot == "scene_01" and problem.code == "truncated_video" and problem.frame is not None
-    assert "damaged video: the decoder reports 'slice CRC mismatch" in problem.message
+    assert "damaged video: the decoder reports" in problem.message and "slice CRC mismatch" in problem.message
     result = CliRunner().invoke(check, [str(actor_dir), "--no-progress"])
     assert result.exit_code == 1 and "slice CRC mismatch" in result.output
     assert "slice CRC mismatch" in str(refused_by_fit(actor_dir, tmp_path))

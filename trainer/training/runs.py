@@ -60,11 +60,14 @@ def read_options(run_dir) -> tuple[TrainOptions, str]:
         raise RunError(f"{run_dir}: no options.json; is this a run folder made by `trainer fit`?")
     try:
         data = json.loads(path.read_text(encoding="utf-8"))
+        if not isinstance(data, dict):
+            raise TypeError(f"a JSON {type(data).__name__}")
         options, actor_dir = data["options"], data["actor_dir"]
     except (json.JSONDecodeError, UnicodeDecodeError) as error:
         raise RunError(f"{path}: not valid JSON ({error}); the run folder's options are damaged") from None
     except (KeyError, TypeError) as error:
-        raise RunError(f"{path}: expected {{'options': {{...}}, 'actor_dir': ...}}, missing {error}") from None
+        what = f"missing {error}" if isinstance(error, KeyError) else f"got {error}"
+        raise RunError(f"{path}: expected {{'options': {{...}}, 'actor_dir': ...}}, {what}") from None
     if not isinstance(options, dict):
         raise RunError(f"{path}: field 'options': expected a table of training options")
     return TrainOptions.from_dict(options, str(path)), actor_dir
