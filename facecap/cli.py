@@ -4,6 +4,7 @@ facecap demo                      # synthetic actor end to end, with a summary
 facecap run shoot.toml --role solver
 facecap keys keys/                # CURVE key pairs for every role
 facecap record --connect tcp://127.0.0.1:5560 --control tcp://127.0.0.1:5561 --out take01/
+facecap livelink --to 127.0.0.1:11111 --subject anna   # rig/weights as Live Link Face packets
 
 This module only parses options and wires the parts together (the launcher's sequencing included).
 """
@@ -21,6 +22,7 @@ from common.config import read_config
 from common.errors import FacecapError
 from facecap.demo import DemoOptions
 from facecap.demo import demo as run_demo
+from facecap.livelink import DEFAULT_PORT, parse_target, stream_livelink
 from facecap.processes import Node, check_options, config_argv, stop_all
 from facecap.recorder import record_stream
 from protocol.curve import CurveClient, generate_keypair
@@ -205,6 +207,64 @@ def record(
     click.echo(
         f"recorded {result.frames} frames to {result.cache_path} (gaps {result.sequence_gaps}, "
         f"restarts {result.restarts}, latency p50 {result.latency_ms_p50:.1f} ms p99 {result.latency_ms_p99:.1f} ms)"
+    )
+
+
+@main.command(cls=Command, context_settings=CONTEXT)
+@click.option("--connect", default=VERTS_ENDPOINT, metavar="ENDPOINT", help="Solver stream (PUB) with rig/weights.")
+@click.option(
+    "--control", default=CONTROL_ENDPOINT, metavar="ENDPOINT", help="Solver control socket (REP) for describe."
+)
+@click.option(
+    "--to",
+    "target",
+    default=f"127.0.0.1:{DEFAULT_PORT}",
+    metavar="HOST:PORT",
+    help="Where Unreal's Live Link Face source listens (its default port is 11111).",
+)
+@click.option("--subject", default="facecap", help="Live Link subject name the engine shows.")
+@click.option("--device-id", default=None, help="Device id sent with every packet [default: stable per subject].")
+@click.option("--frames", type=click.IntRange(min=1), default=None, help="Stop after N packets.")
+@click.option(
+    "--idle-stop-s",
+    type=click.FloatRange(min=0.1),
+    default=None,
+    help="Stop when no weights came for this long after the first [default: run until Ctrl-C].",
+)
+@click.option(
+    "--curve-secret",
+    type=click.Path(exists=True, dir_okay=False),
+    default=None,
+    metavar="NAME.key_secret",
+    help="CURVE: this client's key pair; needs --curve-server-key.",
+)
+@click.option(
+    "--curve-server-key",
+    type=click.Path(exists=True, dir_okay=False),
+    default=None,
+    metavar="NAME.key",
+    help="CURVE: the solver's public key (secures --connect and --control).",
+)
+@log_options
+@config_option()
+def livelink(
+    connect, control, target, subject, device_id, frames, idle_stop_s, curve_secret, curve_server_key, log_level,
+    log_json,
+):  # fmt: skip
+    """Send a solver's rig/weights to Unreal as Live Link Face UDP packets (ARKit curves, no plugin)."""
+    setup_logging("livelink", log_level, log_json)
+    curve = None
+    if curve_secret or curve_server_key:
+        if not (curve_secret and curve_server_key):
+            raise click.UsageError("CURVE needs both --curve-secret and --curve-server-key")
+        curve = CurveClient.from_files(curve_secret, curve_server_key)
+    result = stream_livelink(
+        connect, control, parse_target(target), subject, device_id=device_id, frames=frames,
+        idle_stop_s=idle_stop_s, curve=curve,
+    )  # fmt: skip
+    click.echo(
+        f"sent {result.packets} Live Link Face packets for subject {result.subject} (device {result.device_id}); "
+        f"curves sent as 0: {', '.join(result.missing) or 'none'}"
     )
 
 
