@@ -154,7 +154,7 @@ def _threads_cpu_s(thread_ids) -> float:
     return total / ticks
 
 
-def online_node_fps(model_path, int8_path, seconds: float, rounds: int = 6, tuning=None) -> dict:
+def online_node_fps(model_path, int8_path, seconds: float, rounds: int = 6, tuning=None, overrides=None) -> dict:
     """Node against bare session for one model, latest-only mode over TCP loopback, batch 1.
 
     Bare and node windows alternate; reported per side are the best window's frames/s (least disturbed
@@ -171,7 +171,9 @@ def online_node_fps(model_path, int8_path, seconds: float, rounds: int = 6, tuni
     client_threads = (set(os.listdir("/proc/self/task")) - before) | {str(threading.get_native_id())}
     node = OnlineSolver(
         model,
-        OnlineConfig(frames=frames_pub.endpoint, publish="tcp://127.0.0.1:*", control="tcp://127.0.0.1:*"),
+        OnlineConfig(
+            frames=frames_pub.endpoint, publish="tcp://127.0.0.1:*", control="tcp://127.0.0.1:*", **(overrides or {})
+        ),
         node_context,
     ).start()
     verts = Subscriber(node.endpoints["publish"], ["verts/f32"], latest_only=False, context=context)

@@ -44,6 +44,7 @@ LAZY_OWN = {
     ("bench/solver.py", "trainer.training.export"): "torch",
     ("bench/solver.py", "trainer.training.networks"): "torch",
     ("bench/solver.py", "trainer.training.quantize"): "torch",
+    ("bench/rig.py", "trainer.training.export"): "torch",
     # `trainer fit` still exports and evaluates (a cycle in trainer.training; issue 11 item 4 removes it).
     ("trainer/training/train.py", "trainer.training.evaluate"): "fit -> export/eval cycle",
     ("trainer/training/train.py", "trainer.training.export"): "fit -> export/eval cycle",

@@ -18,7 +18,7 @@ from tqdm import tqdm
 from common.atomic import atomic_write
 from formats.model_file import read_card
 from protocol.model_card import ModelCard
-from trainer.training import metrics, plots
+from trainer.training import metrics, plots, rig_eval
 from trainer.training.runs import RunError, read_metrics, read_options, write_json
 from trainer.training.train import load_data, open_actor
 
@@ -111,6 +111,9 @@ def evaluate_run(run_dir, actor_dir=None, model: str = "model.onnx", worst: int 
             "rmse_vs_mean_face": figures["rmse_mm"] / figures["mean_face_rmse_mm"],
         }
     )
+    if card.rig is not None:
+        truth_weights = rig_eval.true_val_weights(actor, val, options.max_val_frames)
+        figures["rig"] = rig_eval.rig_figures(card, pred, val.vertices, truth_weights)
 
     animated = np.flatnonzero(card.mask.astype(bool))
     per_frame = metrics.per_frame_rmse_mm(pred, val.vertices, animated)
@@ -147,7 +150,13 @@ def evaluate_run(run_dir, actor_dir=None, model: str = "model.onnx", worst: int 
     log(
         f"eval {model_path.name}: val RMSE {figures['rmse_mm']:.3f} mm (mean face {figures['mean_face_rmse_mm']:.3f}, "
         f"PCA floor {figures['pca_floor_rmse_mm']:.3f}) over {figures['frames']} frames; "
-        f"report {run_dir / f'report{suffix}.md'}"
+        + (
+            f"rig floor {figures['rig']['rig_floor_rmse_mm']:.3f} mm, rig through the network "
+            f"{figures['rig']['rig_through_network_rmse_mm']:.3f} mm, weight RMSE {figures['rig']['weights_rmse']}; "
+            if "rig" in figures
+            else ""
+        )
+        + f"report {run_dir / f'report{suffix}.md'}"
     )
     return figures
 
@@ -186,6 +195,8 @@ def _report(run_dir: Path, card: ModelCard, f: dict, records: list[dict]) -> str
         "",
     ]
     lines += ["| region | RMSE mm |", "|---|---|", *[f"| {k} | {v:.3f} |" for k, v in f["region_rmse_mm"].items()], ""]
+    if "rig" in f:
+        lines += rig_eval.report_lines(f["rig"])
     j = f["jitter_mm_per_frame2"]
     lines += [
         f"Temporal jitter (RMS second difference, mm/frame^2): prediction {j['prediction']:.4f}, "
