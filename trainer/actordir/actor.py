@@ -46,6 +46,7 @@ from formats.pointcache import PointCacheError, read_npy, read_pc2
 from formats.preprocess import Crop
 from formats.rig import ActorRig, read_rig
 from trainer.actordir.errors import ActorDirError, Problem
+from trainer.actordir.geometry import check_geometry
 
 __all__ = ["SHOT_KINDS", "SPLITS", "REQUIRED_UNITS", "Actor", "Shot", "load_actor", "check_actor"]
 HEAD_EXTENT_CM = (5.0, 100.0)  # a template outside this span was almost surely exported in mm or m
@@ -186,6 +187,9 @@ def _inspect(root: Path, decode: str, progress) -> tuple[Actor | None, list[Prob
         seen[key] = shot_dir.name
         if shot is not None:
             shots.append(shot)
+
+    if template is not None and not problems:  # another unit, up axis or vertex order: legal arrays, wrong data
+        check_geometry(root, template, shots, report, _rel)
 
     if shots_root.is_dir():
         if not shot_dirs(root):
