@@ -213,7 +213,7 @@ def _thread_cpu_table() -> dict[str, tuple[str, float]]:
     return table
 
 
-def online_node_fps(model: SolverModel, seconds: float, rounds: int = 6) -> dict:
+def online_node_fps(model: SolverModel, seconds: float, rounds: int = 6, overrides=None) -> dict:
     """Node against bare session for one model, latest-only mode over TCP loopback, batch 1.
 
     Bare and node windows alternate; reported per side are the best window's frames/s (least disturbed
@@ -229,7 +229,9 @@ def online_node_fps(model: SolverModel, seconds: float, rounds: int = 6) -> dict
     client_threads = (set(os.listdir("/proc/self/task")) - before) | {str(threading.get_native_id())}
     node = OnlineSolver(
         model,
-        OnlineConfig(frames=frames_pub.endpoint, publish="tcp://127.0.0.1:*", control="tcp://127.0.0.1:*"),
+        OnlineConfig(
+            frames=frames_pub.endpoint, publish="tcp://127.0.0.1:*", control="tcp://127.0.0.1:*", **(overrides or {})
+        ),
         node_context,
     ).start()
     verts = Subscriber(node.endpoints["publish"], ["verts/f32"], latest_only=False, context=context)

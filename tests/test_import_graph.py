@@ -44,6 +44,7 @@ LAZY_OWN = {
     ("bench/solver.py", "trainer.training.export"): "torch",
     ("bench/solver.py", "trainer.training.networks"): "torch",
     ("bench/solver.py", "trainer.training.quantize"): "torch",
+    ("bench/rig.py", "trainer.training.export"): "torch",
     # The GPU check exports its model and runs torch reference rows; `python -m bench gpu -h` starts without torch.
     ("bench/gpu.py", "trainer.training.export"): "torch",
     ("bench/gpu.py", "trainer.training.networks"): "torch",

@@ -20,6 +20,7 @@ from tqdm import tqdm
 from common.atomic import atomic_write
 from common.errors import FacecapError
 from common.logs import TextFormatter
+from common.names import safe_name
 from trainer.training.options import TrainOptions
 
 CHECKPOINT_FORMAT = 1
@@ -33,7 +34,7 @@ class RunError(FacecapError, RuntimeError):
 def new_run_dir(runs_dir, actor: str, preset: str) -> Path:
     runs_dir = Path(runs_dir)
     runs_dir.mkdir(parents=True, exist_ok=True)
-    safe_actor = re.sub(r"[^A-Za-z0-9_.-]+", "_", actor) or "actor"
+    safe_actor = safe_name(actor)
     while True:
         numbers = [int(m.group(1)) for p in runs_dir.iterdir() if (m := re.match(r"(\d{5})-", p.name))]
         path = runs_dir / f"{max(numbers, default=-1) + 1:05d}-{safe_actor}-{preset}"
@@ -60,11 +61,14 @@ def read_options(run_dir) -> tuple[TrainOptions, str]:
         raise RunError(f"{run_dir}: no options.json; is this a run folder made by `trainer fit`?")
     try:
         data = json.loads(path.read_text(encoding="utf-8"))
+        if not isinstance(data, dict):
+            raise TypeError(f"a JSON {type(data).__name__}")
         options, actor_dir = data["options"], data["actor_dir"]
     except (json.JSONDecodeError, UnicodeDecodeError) as error:
         raise RunError(f"{path}: not valid JSON ({error}); the run folder's options are damaged") from None
     except (KeyError, TypeError) as error:
-        raise RunError(f"{path}: expected {{'options': {{...}}, 'actor_dir': ...}}, missing {error}") from None
+        what = f"missing {error}" if isinstance(error, KeyError) else f"got {error}"
+        raise RunError(f"{path}: expected {{'options': {{...}}, 'actor_dir': ...}}, {what}") from None
     if not isinstance(options, dict):
         raise RunError(f"{path}: field 'options': expected a table of training options")
     return TrainOptions.from_dict(options, str(path)), actor_dir
