@@ -400,7 +400,8 @@ def measure(models: dict, seconds: float, log) -> int:
         )
 
     log("\nonline node (frames in over TCP, f32 vertex frames out, latest-only, batch 1) with the auto choice,")
-    log("against the best bare backend x precision above and its own bare session (interleaved windows)")
+    log("against its own bare session (interleaved windows) and so against the best bare backend x precision above")
+    log("  (node/best = node/bare x the table's auto-choice/best at batch 1; 'best' is the table's frames/s)")
     log("  per-thread CPU ms per frame: receive = receive + decode + check; solve = solve + encode + send;")
     log("  zmq-io = the node's ZeroMQ I/O thread; workers = the inference library's intra-op threads")
     log(
@@ -422,7 +423,11 @@ def measure(models: dict, seconds: float, log) -> int:
             )
             result = online_node_fps(model, seconds)
             node, bare = result["node"], result["bare"]
-            vs_best, vs_bare = node["fps_best"] / best["fps"], node["fps_best"] / bare["fps_best"]
+            # Node and its own bare session are measured in interleaved windows; the best bare backend earlier in
+            # the table. On a shared machine the load moves between the two, so node / best is the interleaved
+            # node / bare times the table's own-choice / best (both ratios measured side by side).
+            vs_bare = node["fps_best"] / bare["fps_best"]
+            vs_best = vs_bare * choice["fps"] / best["fps"]
             cpu_ratio = bare["cpu_ms_per_frame"] / node["cpu_ms_per_frame"]
             if threads == 0:
                 ratios.append((preset, vs_best, cpu_ratio))
