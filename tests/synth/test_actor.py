@@ -11,12 +11,15 @@ from trainer.synth.actor import (
     SHOT_FRAMES_RANGE,
     TRACKING_NOISE_MM,
     actor_plan,
+    image_motion_px,
     plan_shots,
+    sensor_stream,
     shot_micro_motion,
     shot_performance,
     shot_tracking_noise,
 )
 from trainer.synth.face import FaceModel
+from trainer.synth.headcam import HeadCam
 from trainer.synth.render import CameraRenderer, HeadPose
 
 SEED = 5
@@ -33,7 +36,8 @@ def actor_dir(tmp_path_factory):
     out = root / "tiny"
     # --minutes overrides the config file's 2.0; the rest comes from the file.
     result = CliRunner().invoke(
-        trainer_main, ["synth", str(out), "--config", str(config), "--minutes", str(MINUTES), "--no-progress"]
+        trainer_main,
+        ["synth", str(out), "--config", str(config), "--minutes", str(MINUTES), "--codec", "ffv1", "--no-progress"],
     )
     assert result.exit_code == 0, result.output
     assert (
@@ -73,13 +77,18 @@ def test_shots_hold_the_ground_truth_and_the_rendered_frames(actor_dir):
     noise_mm = 10 * np.sqrt(np.mean(np.sum((stored - expected)[:, face.template.mask] ** 2, axis=2)))
     assert abs(noise_mm - TRACKING_NOISE_MM) < 1e-3
     renderer = CameraRenderer(face, *SIZE)
+    camera = HeadCam(*SIZE)
     try:
         assert Crop(*renderer.crop) == actor.crop
+        motion = image_motion_px(renderer, head, FPS)
+        sensor = sensor_stream(plans[shot.name], SEED)  # sequential: every frame in order
         with shot.open_frames() as frames:
             for t, frame in enumerate(frames.iter()):
+                picture = renderer.render(expected[t], HeadPose.from_array(head[t]), float(gain[t]))
+                again = camera.process(picture, motion[t], sensor)
                 if t in (0, shot.frame_count - 1):
-                    again = renderer.render(expected[t], HeadPose.from_array(head[t]), float(gain[t]))
-                    np.testing.assert_array_equal(frame, again)  # lossless video, deterministic render
+                    # Lossless video, deterministic render and sensor: the head-cam picture exactly.
+                    np.testing.assert_array_equal(frame, again)
     finally:
         renderer.release()
 

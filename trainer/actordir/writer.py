@@ -53,7 +53,9 @@ class ActorWriter:
         notes: str = "",
         codec: str = "ffv1",
         overwrite: bool = False,
+        bit_rate: int | None = None,
     ):
+        """bit_rate: for codec h264, a constant bit rate (bits/s) as a recorder writes, instead of CRF 16."""
         if units != REQUIRED_UNITS:
             raise ValueError(f'units must be "{REQUIRED_UNITS}" (positions in centimetres), got {units!r}')
         if codec not in CODECS:
@@ -70,6 +72,7 @@ class ActorWriter:
             raise ValueError(f"codec h264 (4:2:0) needs an even frame size, got {self.source_size}; use codec='ffv1'")
         self.template = template
         self.codec = codec
+        self.bit_rate = int(bit_rate) if bit_rate else None
         self.overwrite = overwrite
         self._open: dict[str, ShotWriter] = {}
         self.shot_names: list[str] = []
@@ -156,7 +159,7 @@ class ShotWriter:
             if not video.isOpened():
                 raise RuntimeError(f"{path}: OpenCV could not open an FFV1 writer (needs its FFmpeg backend)")
             return _BackgroundEncoder(_CvVideo(video), path)
-        return _BackgroundEncoder(_AvVideo(path, self.actor.fps, width, height), path)
+        return _BackgroundEncoder(_AvVideo(path, self.actor.fps, width, height, self.actor.bit_rate), path)
 
     def save_array(self, filename: str, array: np.ndarray) -> None:
         """A per-shot .npy beside the vertices (rig_weights.npy: ACTOR_DIR.md); it lands with the shot or not at all."""
@@ -314,13 +317,23 @@ class _CvVideo:
 
 
 class _AvVideo:
-    def __init__(self, path, fps, width, height):
+    def __init__(self, path, fps, width, height, bit_rate=None):
         self._container = av.open(str(path), "w")
         rate = Fraction(fps).limit_denominator(1001)
         self._stream = self._container.add_stream("libx264", rate=rate)
         self._stream.width, self._stream.height = width, height
         self._stream.pix_fmt = "yuv420p"
-        self._stream.options = {"crf": str(H264_CRF), "preset": "veryfast"}
+        if bit_rate:
+            # A recorder's rate control: the average held to bit_rate, one second of buffer.
+            self._stream.bit_rate = bit_rate
+            self._stream.options = {
+                "preset": "veryfast",
+                "maxrate": str(bit_rate),
+                "bufsize": str(bit_rate),
+                "threads": "1",  # one slice layout whatever the machine: the same bytes everywhere
+            }
+        else:
+            self._stream.options = {"crf": str(H264_CRF), "preset": "veryfast"}
         self._av = av
 
     def write(self, frame):

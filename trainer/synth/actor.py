@@ -27,6 +27,7 @@ from formats.preprocess import Crop
 from formats.rig import write_rig
 from trainer.actordir import ActorWriter
 from trainer.synth.face import CONTROL_NAMES, FaceModel
+from trainer.synth.headcam import EXPOSURE_S, HeadCam, headcam_bit_rate
 from trainer.synth.performance import (
     SHOT_KINDS,
     generate_controls,
@@ -145,6 +146,20 @@ def shot_tracking_noise(plan: ShotPlan, seed: int, fps: float, face: FaceModel, 
     return tracking_noise(rng, plan.frames, fps, face.rest_vertices, face.template.mask, rms_mm)
 
 
+def sensor_stream(plan: ShotPlan, seed: int) -> np.random.Generator:
+    """The head-cam sensor's noise of one planned shot (a stream of its own)."""
+    return np.random.default_rng([seed, 0x5407, plan.index, 3])
+
+
+def image_motion_px(renderer: CameraRenderer, head: np.ndarray, fps: float) -> np.ndarray:
+    """(T, 2) px: how far the face moves in the picture during each frame's exposure (motion blur)."""
+    lay = renderer.face.layout
+    centre = np.array([0.0, 0.5 * (lay.eye_y_cm + lay.mouth_y_cm), lay.face_front_z_cm - 1.0])
+    track = np.stack([renderer.project(centre, HeadPose.from_array(h)) for h in head])
+    velocity = np.gradient(track, axis=0) if len(track) > 1 else np.zeros_like(track)
+    return velocity * (EXPOSURE_S * fps)
+
+
 def _dir_bytes(path: Path) -> int:
     return sum(p.stat().st_size for p in path.rglob("*") if p.is_file())
 
@@ -157,15 +172,18 @@ def synthesize_actor(
     fps: float = 30.0,
     name: str | None = None,
     val_fraction: float = 0.1,
-    codec: str = "ffv1",
+    codec: str = "h264",
     overwrite: bool = False,
     progress: bool = True,
     tracking_noise_mm: float = TRACKING_NOISE_MM,
+    bit_rate: int | None = None,
 ) -> SynthSummary:
     """Write a synthetic actor_dir of about `minutes` of footage; returns what was written and how fast.
 
     The vertices written are what a tracker would export (the truth plus tracking_noise_mm RMS of
-    correlated noise); the truth goes to each shot's vertices_clean.npy when there is noise."""
+    correlated noise); the truth goes to each shot's vertices_clean.npy when there is noise. Frames
+    are what the head-cam records (trainer.synth.headcam): codec "h264" at a head-cam recorder's bit
+    rate (bit_rate bits/s, default headcam_bit_rate), "ffv1" lossless."""
     if not minutes > 0:
         raise ValueError(f"minutes must be > 0, got {minutes}")
     if not tracking_noise_mm >= 0:
@@ -176,6 +194,7 @@ def synthesize_actor(
     plans = actor_plan(minutes, seed, fps, val_fraction)
     face = FaceModel(seed)
     renderer = CameraRenderer(face, width, height)
+    headcam = HeadCam(width, height)
     crop = Crop(*renderer.crop)
     notes = (
         f"synthetic actor (trainer.synth), seed {seed}; {face.template.vertex_count} vertices, "
@@ -195,6 +214,7 @@ def synthesize_actor(
             notes=notes,
             codec=codec,
             overwrite=overwrite,
+            bit_rate=(bit_rate or headcam_bit_rate((width, height), fps)) if codec == "h264" else None,
         ) as writer:
             rig = synth_rig(face, name or out_dir.name or "synth")
             write_rig(out_dir, rig, RIG_NOTE)
@@ -208,10 +228,13 @@ def synthesize_actor(
                     noise = shot_tracking_noise(plan, seed, fps, face, tracking_noise_mm)
                     if tracking_noise_mm > 0:
                         shot.save_array("vertices_clean.npy", truth)
+                    motion = image_motion_px(renderer, head, fps)
+                    sensor_rng = sensor_stream(plan, seed)
                     for t in range(plan.frames):
                         tic = time.perf_counter()
                         # The camera sees the real face; only the exported vertices carry the tracker's error.
-                        frame = renderer.render(truth[t], HeadPose.from_array(head[t]), float(gain[t]))
+                        picture = renderer.render(truth[t], HeadPose.from_array(head[t]), float(gain[t]))
+                        frame = headcam.process(picture, motion[t], sensor_rng)
                         toc = time.perf_counter()
                         shot.append(frame, truth[t] + noise[t])
                         write_s += time.perf_counter() - toc

@@ -33,9 +33,17 @@ from trainer.synth.actor import TRACKING_NOISE_MM, describe, synthesize_actor
 @click.option("--name", default=None, help="Actor name in actor.toml [default: OUT_DIR's name].")
 @click.option(
     "--codec",
-    type=click.Choice(["ffv1", "h264"]),
-    default="ffv1",
-    help="Frame video codec: ffv1 is lossless, h264 ~15x smaller.",
+    type=click.Choice(["h264", "ffv1"]),
+    default="h264",
+    show_default=True,
+    help="Frame video codec: h264 at a head-cam recorder's bit rate (as real footage comes), ffv1 lossless.",
+)
+@click.option(
+    "--bit-rate-mbps",
+    type=click.FloatRange(min=0.1),
+    default=None,
+    metavar="MBPS",
+    help="H.264 bit rate [default: a head-cam recorder's, ~20 Mbit/s at 1200x1600, scaled by frame size].",
 )
 @click.option(
     "--tracking-noise-mm",
@@ -49,7 +57,19 @@ from trainer.synth.actor import TRACKING_NOISE_MM, describe, synthesize_actor
 @click.option("--progress/--no-progress", default=True, help="Show a progress bar.")
 @config_option()
 def synth(
-    out_dir, minutes, seed, width, height, fps, val_fraction, name, codec, tracking_noise_mm, overwrite, progress
+    out_dir,
+    minutes,
+    seed,
+    width,
+    height,
+    fps,
+    val_fraction,
+    name,
+    codec,
+    bit_rate_mbps,
+    tracking_noise_mm,
+    overwrite,
+    progress,
 ):
     """Write a synthetic actor (rendered centre-camera frames + ground-truth vertices) to OUT_DIR."""
     summary = synthesize_actor(
@@ -64,5 +84,6 @@ def synth(
         overwrite=overwrite,
         progress=progress,
         tracking_noise_mm=tracking_noise_mm,
+        bit_rate=int(bit_rate_mbps * 1e6) if bit_rate_mbps else None,
     )
     click.echo(describe(summary))

@@ -23,6 +23,7 @@ HEAD_MOTION_FIELDS = ("tx_cm", "ty_cm", "tz_cm", "rx_deg", "ry_deg", "rz_deg", "
 HEAD_TRANSLATION_CM = 1.0
 HEAD_ROTATION_DEG = 3.0
 HEAD_ZOOM = 0.03
+JOLT_RISE_S = 0.12  # a quick head move takes this long
 MAINS_HZ = 50.0
 FLICKER_DEPTH = 0.05  # peak-to-mean light modulation of the LEDs before the exposure averages it
 EXPOSURE_S = 0.004
@@ -291,13 +292,29 @@ def generate_micro_motion(frames: int, fps: float, rng: np.random.Generator, cou
     return (MICRO_AMPLITUDE_CM * (0.8 * slow + 0.6 * quick)).astype(np.float32)
 
 
+def _head_jolts(rng, frames: int, fps: float, mean_interval_s: float = 6.0) -> np.ndarray:
+    """(frames, 7) quick head moves (a nod, a glance, a shrug) in units of the motion limits: each
+    reaches its offset in ~0.12 s and relaxes over ~1 s; fast enough to smear in the exposure."""
+    out = np.zeros((frames, 7))
+    time_s = np.arange(frames) / fps
+    start = rng.exponential(mean_interval_s)
+    while start < frames / fps:
+        direction = rng.normal(size=6)
+        offset = rng.uniform(0.3, 0.6) * direction / np.linalg.norm(direction)
+        rise = _ease((time_s - start) / JOLT_RISE_S)
+        relax = np.exp(-np.maximum(time_s - start - JOLT_RISE_S, 0.0) / 1.0)
+        out[:, :6] += (rise * relax)[:, None] * offset
+        start += 0.5 + rng.exponential(mean_interval_s)
+    return out
+
+
 def generate_head_motion(frames: int, fps: float, rng: np.random.Generator, amount: float = 1.0) -> np.ndarray:
     """(frames, 7) smooth small head motion: tx, ty, tz (cm), rx, ry, rz (degrees), zoom (factor).
 
     Within about +-1 cm, +-3 degrees and +-3% zoom (SPEC: augmentation must cover at least this)."""
     slow = smooth_noise(rng, frames, fps, 1.2, 7)
     sway = smooth_noise(rng, frames, fps, 0.35, 7)
-    motion = np.tanh(0.45 * (0.85 * slow + 0.5 * sway)) * amount
+    motion = np.clip(np.tanh(0.45 * (0.85 * slow + 0.5 * sway)) + _head_jolts(rng, frames, fps), -1.0, 1.0) * amount
     limits = np.array([HEAD_TRANSLATION_CM] * 3 + [HEAD_ROTATION_DEG] * 3 + [HEAD_ZOOM])
     out = motion * limits
     out[:, 6] += 1.0
