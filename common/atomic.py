@@ -49,6 +49,14 @@ def fsync_dir(directory) -> None:
             os.close(fd)
 
 
+def named(error: OSError, path) -> OSError:
+    """The error with `path` as its file where the OS gave none (a write or close that hit a full disk), so
+    the CLI reports it as one line naming the file instead of a bug."""
+    if error.filename is None and error.errno is not None:
+        return OSError(error.errno, error.strerror or os.strerror(error.errno), str(path))
+    return error
+
+
 def commit(partial, final) -> None:
     """Atomically move a finished partial file or directory into place (replacing any old version)."""
     os.replace(partial, final)
@@ -76,10 +84,13 @@ def atomic_write(path, mode: str = "wb", permissions: int | None = None, encodin
         os.fsync(fh.fileno())
         fh.close()
         commit(tmp, path)
-    except BaseException:
-        fh.close()
+    except BaseException as error:
+        with contextlib.suppress(OSError):  # closing flushes again, and a full disk refuses that too
+            fh.close()
         with contextlib.suppress(FileNotFoundError):
             tmp.unlink()
+        if isinstance(error, OSError):
+            raise named(error, path) from None
         raise
 
 
@@ -94,7 +105,9 @@ def atomic_path(path, keep_suffix: bool = False):
         yield tmp
         fsync_file(tmp)
         commit(tmp, path)
-    except BaseException:
+    except BaseException as error:
         with contextlib.suppress(FileNotFoundError):
             tmp.unlink()
+        if isinstance(error, OSError):
+            raise named(error, path) from None
         raise

@@ -37,7 +37,7 @@ import socket
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-from common.atomic import atomic_write, partial_path
+from common.atomic import atomic_write, named, partial_path
 from common.errors import FacecapError, OutputConflict, OutputExists
 
 log = logging.getLogger("common.ownership")
@@ -436,9 +436,15 @@ class OutputLock:
                 _describe_owner(previous),
             )
         owner = {"pid": os.getpid(), "host": socket.gethostname(), "command": self.command, "since": _now()}
-        os.ftruncate(fd, 0)
-        os.pwrite(fd, json.dumps(owner).encode(), 0)
-        os.fsync(fd)
+        try:
+            os.ftruncate(fd, 0)
+            os.pwrite(fd, json.dumps(owner).encode(), 0)
+            os.fsync(fd)
+        except OSError as error:  # a full disk: no lock, and no empty lock file left claiming the folder
+            os.close(fd)
+            with contextlib.suppress(OSError):
+                os.unlink(self.path)
+            raise named(error, self.path) from None
         self._fd = fd
         return self
 

@@ -8,13 +8,14 @@ rename on completion; must never leave a final-named file that is incomplete.
 
 from __future__ import annotations
 
+import contextlib
 import os
 import struct
 from pathlib import Path
 
 import numpy as np
 
-from common.atomic import atomic_write, commit, partial_path
+from common.atomic import atomic_write, commit, named, partial_path
 from common.errors import FacecapError
 
 PC2_MAGIC = b"POINTCACHE2\0"
@@ -96,17 +97,24 @@ class _StreamingCache:
             frames = frames[None]
         if frames.ndim != 3 or frames.shape[1:] != (self.point_count, 3):
             raise PointCacheError(f"{self.path}: samples must be (T, {self.point_count}, 3), got {frames.shape}")
-        self._fh.write(np.ascontiguousarray(frames, dtype="<f4").tobytes())
+        try:
+            self._fh.write(np.ascontiguousarray(frames, dtype="<f4").tobytes())
+        except OSError as error:  # a full disk: name the file, so the command says so in one line
+            raise named(error, self.partial) from None
         self.sample_count += len(frames)
 
     def close(self) -> None:
         if self._fh is None:
             return
         offset, header = self._final_header()
-        self._fh.seek(offset)
-        self._fh.write(header)
-        self._fh.flush()
-        os.fsync(self._fh.fileno())
+        try:
+            self._fh.seek(offset)
+            self._fh.write(header)
+            self._fh.flush()
+            os.fsync(self._fh.fileno())
+        except OSError as error:
+            self.abandon()
+            raise named(error, self.partial) from None
         self._fh.close()
         self._fh = None
         commit(self.partial, self.path)
@@ -114,8 +122,10 @@ class _StreamingCache:
     def abandon(self) -> None:
         """Stop without completing: the .partial stays on disk (PC2Writer can resume it)."""
         if self._fh is not None:
-            self._fh.flush()
-            self._fh.close()
+            with contextlib.suppress(OSError):  # what a full disk refused is lost; the rest stays in the .partial
+                self._fh.flush()
+            with contextlib.suppress(OSError):
+                self._fh.close()
             self._fh = None
 
     def __enter__(self):

@@ -23,7 +23,7 @@ import numpy as np
 import torch
 from tqdm import tqdm
 
-from common.atomic import commit, partial_path
+from common.atomic import commit, named, partial_path
 from common.errors import FacecapError
 from formats import preprocess as preprocess_module
 from formats.preprocess import preprocess
@@ -143,8 +143,8 @@ def _build_cache(path: Path, actor, shots, counts, out_hw, split) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = partial_path(path)
     total = int(sum(counts))
-    out = np.lib.format.open_memmap(tmp, mode="w+", dtype=np.uint8, shape=(total, *out_hw))
     try:
+        out = np.lib.format.open_memmap(tmp, mode="w+", dtype=np.uint8, shape=(total, *out_hw))
         with tqdm(total=total, desc=f"preprocess {split} frames", unit="frame", dynamic_ncols=True) as bar:
             row = 0
             for shot, count in zip(shots, counts, strict=True):
@@ -167,8 +167,10 @@ def _build_cache(path: Path, actor, shots, counts, out_hw, split) -> None:
         out.flush()
         del out
         commit(tmp, path)
-    except BaseException:
+    except BaseException as error:
         tmp.unlink(missing_ok=True)
+        if isinstance(error, OSError):
+            raise named(error, tmp) from None
         raise
 
 

@@ -11,6 +11,7 @@ rejects or whose onnxruntime output differs from torch's by more than 1e-4 cm.
 
 import copy
 import dataclasses
+import errno
 import warnings
 from pathlib import Path
 
@@ -20,7 +21,7 @@ import onnxruntime as ort
 import torch
 from torch import nn
 
-from common.atomic import commit, fsync_file, partial_path
+from common.atomic import commit, fsync_file, named, partial_path
 from common.errors import FacecapError
 from formats.rig import ActorRig
 from formats.rigsolve import SolveSettings
@@ -113,6 +114,8 @@ def export_model(net: ConvFaceNet, card: ModelCard, path, check_batch: int = 2) 
         tmp.unlink(missing_ok=True)
         if isinstance(error, ExportError):
             raise
+        if isinstance(error, OSError) and error.errno in (errno.ENOSPC, errno.EDQUOT, errno.EROFS):
+            raise named(error, path) from None  # a full or read-only disk: the CLI's one line, exit 3
         raise ExportError(f"{path}: export failed ({type(error).__name__}: {error})") from error
     return card
 

@@ -15,6 +15,7 @@ or augment validation frames.
 """
 
 import math
+import shutil
 import time
 from pathlib import Path
 
@@ -172,7 +173,11 @@ def fit(
     train, val = load_data(actor, actor_dir, options)  # every frame read before a run folder exists
     if not resume:
         run_dir = new_run_dir(options.runs_dir, actor.name, options.preset)
-        write_options(run_dir, options, Path(actor_dir).resolve())
+        try:
+            write_options(run_dir, options, Path(actor_dir).resolve())
+        except OSError:
+            shutil.rmtree(run_dir, ignore_errors=True)  # a full disk leaves no empty run folder behind
+            raise
     log = RunLog(run_dir, quiet=quiet)
     configure_torch(options, device)
     log(
