@@ -53,10 +53,7 @@ def commands(actor_dir, model, cache, tmp_path):
         "fit --cache-dir": (trainer_main, ["fit", *fit, "--runs-dir", str(tmp_path / "r"), "--cache-dir", "OUT/c"]),
         "synth": (trainer_main, ["synth", "OUT/actor", "--minutes", "0.01", "--width", "64", "--height", "64"]),
         "batch --out": (solver_main, ["batch", "--model", str(model), video, "--out", "OUT/solved", "--no-progress"]),
-        "viewer strip --out": (
-            viewer_main,
-            ["strip", str(cache), "--mesh", str(actor_dir / "mesh.obj"), "--out", "OUT/s.png"],
-        ),
+        "viewer strip --out": (viewer_main, ["strip", str(cache), "--mesh", mesh, "--out", "OUT/s.png"]),
         "keys": (facecap_main, ["keys", "OUT/keys"]),
     }
 

@@ -25,6 +25,7 @@ from tqdm import tqdm
 
 from common.atomic import commit, named, partial_path
 from common.errors import FacecapError
+from common.names import safe_name
 from formats import preprocess as preprocess_module
 from formats.preprocess import preprocess
 from trainer.training.augment import AugmentRanges, augment, sample_rng
@@ -59,13 +60,20 @@ class FrameSet:
 
     def subsample(self, max_frames: int) -> "FrameSet":
         """An even subsample (whole set when max_frames is 0 or not smaller); shot layout kept."""
-        if not max_frames or max_frames >= len(self):
+        keep = subsample_indices(len(self), max_frames)
+        if keep is None:
             return self
-        keep = np.unique(np.linspace(0, len(self) - 1, max_frames).round().astype(np.int64))
         starts = [int(np.searchsorted(keep, s)) for s in self.shot_starts]
         names = [n for n, s, e in zip(self.shot_names, starts, [*starts[1:], len(keep)], strict=True) if e > s]
         starts = sorted(set(s for s, e in zip(starts, [*starts[1:], len(keep)], strict=True) if e > s))
         return FrameSet(np.asarray(self.images[keep]), np.asarray(self.vertices[keep]), names, starts)
+
+
+def subsample_indices(count: int, max_frames: int) -> np.ndarray | None:
+    """The frames FrameSet.subsample keeps (None: all), so arrays beside a split can follow it."""
+    if not max_frames or max_frames >= count:
+        return None
+    return np.unique(np.linspace(0, count - 1, max_frames).round().astype(np.int64))
 
 
 def default_cache_dir() -> Path:
@@ -107,7 +115,8 @@ def load_split(actor, actor_dir, shots, out_hw: tuple[int, int], cache_dir=None,
     counts = [int(s.frame_count) for s in shots]
     starts = [int(v) for v in np.cumsum([0, *counts])[:-1]]
     cache_dir = Path(cache_dir) if cache_dir else default_cache_dir()
-    path = cache_dir / f"{actor.name}-{split}-{out_hw[0]}x{out_hw[1]}-{cache_key(actor_dir, shots, crop, out_hw)}.npy"
+    key = cache_key(actor_dir, shots, crop, out_hw)
+    path = cache_dir / f"{safe_name(actor.name)}-{split}-{out_hw[0]}x{out_hw[1]}-{key}.npy"  # names from files
     if not path.is_file():
         _build_cache(path, actor, shots, counts, out_hw, split)
     images = _open_cache(path, (int(sum(counts)), *out_hw))
