@@ -3,13 +3,17 @@ PY := .venv/bin/python
 BLENDER_PY := .venv-blender/bin/python
 CPP_BUILD := build/cpp
 
-.PHONY: setup demo test test-py test-cpp test-blender blender-extension lint bench clean
+.PHONY: setup demo livelink-demo test test-py test-cpp test-blender blender-extension lint bench clean
 
 setup:
 	@bash scripts/setup.sh
 
 demo: setup
 	$(PY) -m facecap demo
+
+# rig/weights from the live chain as Live Link Face packets, the capture decoded by pylivelinkface (docs/LIVELINK.md)
+livelink-demo: setup
+	$(PY) -m facecap livelink-demo
 
 test: setup test-cpp test-py test-blender
 

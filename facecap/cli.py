@@ -9,6 +9,7 @@ facecap livelink --to 127.0.0.1:11111 --subject anna   # rig/weights as Live Lin
 This module only parses options and wires the parts together (the launcher's sequencing included).
 """
 
+import json
 import logging
 import sys
 import time
@@ -285,6 +286,34 @@ def livelink(
         f"sent {result.packets} Live Link Face packets for subject {result.subject} (device {result.device_id}); "
         f"curves sent as 0: {', '.join(result.missing) or 'none'}"
     )
+
+
+@main.command("livelink-demo", cls=Command, context_settings=CONTEXT)
+@click.option(
+    "--workdir",
+    type=click.Path(file_okay=False, path_type=Path),
+    default=Path("out/livelink-demo"),
+    help="Where the actor, run, capture and take go (reused when the options match).",
+)
+@click.option("--minutes", type=click.FloatRange(min=0.05), default=0.5, help="Synthetic actor length.")
+@click.option("--preset", default="tiny", help="Training preset of the demo's model (trainer/presets).")
+@click.option("--subject", default="facecap-demo", help="Live Link subject name.")
+@click.option("--base-port", type=click.IntRange(1024, 65000), default=5650, help="First of the local TCP ports.")
+@log_options
+@config_option()
+def livelink_demo(workdir, minutes, preset, subject, base_port, log_level, log_json):
+    """rig/weights from the live chain as Live Link Face packets: a capture decoded by pylivelinkface, plus the
+    take's weights CSVs and USD."""
+    from facecap.livelink_demo import demo_options
+    from facecap.livelink_demo import livelink_demo as run
+
+    setup_logging("livelink-demo", log_level, log_json)
+    summary = run(
+        demo_options(workdir=workdir, minutes=minutes, preset=preset, width=300, height=400, base_port=base_port,
+                     int8=False),
+        subject,
+    )  # fmt: skip
+    click.echo(json.dumps(summary, indent=2))
 
 
 if __name__ == "__main__":

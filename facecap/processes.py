@@ -27,6 +27,7 @@ NODE_COMMANDS = {
     "solver-node batch": "solver_node.cli:batch",
     "viewer": "viewer.cli:main",
     "facecap record": "facecap.cli:record",
+    "facecap livelink": "facecap.cli:livelink",
 }
 
 

@@ -45,6 +45,8 @@ LAZY_OWN = {
     ("bench/solver.py", "trainer.training.networks"): "torch",
     ("bench/solver.py", "trainer.training.quantize"): "torch",
     ("bench/rig.py", "trainer.training.export"): "torch",
+    # `facecap livelink-demo` decodes its capture with pylivelinkface (the dev extra); the CLI starts without it.
+    ("facecap/cli.py", "facecap.livelink_demo"): "pylivelinkface",
     # `trainer fit` still exports and evaluates (a cycle in trainer.training; issue 11 item 4 removes it).
     ("trainer/training/train.py", "trainer.training.evaluate"): "fit -> export/eval cycle",
     ("trainer/training/train.py", "trainer.training.export"): "fit -> export/eval cycle",

@@ -116,6 +116,7 @@ class StreamClient:
         self.latest_preview: np.ndarray | None = None
         self.latest_preview_message: protocol.Preview | None = None  # crop, source size, take, timecode
         self.latest_heartbeat: protocol.Heartbeat | None = None
+        self.latest_weights: protocol.RigWeights | None = None  # of the described rig (HUD), when it has one
         self.last_error = ""
         self._stream: int | None = None
         self._last_seq: int | None = None
@@ -125,6 +126,7 @@ class StreamClient:
         self._retired_errors = self._retired_gaps = 0  # totals of subscribers replaced on an encoding change
 
         self._sub: Subscriber | None = None
+        self._rig_subscribed = False
         self._subscribe(None if encoding == "auto" else encoding)
         self._preview = None
         if preview:
@@ -257,13 +259,16 @@ class StreamClient:
 
     def _subscribe(self, encoding: str | None) -> None:
         """(Re)open the vertex subscriber for one encoding (None: heartbeats only, until describe says)."""
-        if self._sub is not None and encoding == self.encoding:
+        rig = self.describe is not None and self.describe.rig is not None
+        if self._sub is not None and encoding == self.encoding and rig == self._rig_subscribed:
             return
         if self._sub is not None:
             self._retired_errors += self._sub.stats.decode_errors + self._sub.stats.version_mismatches
             self._retired_gaps += self._sub.stats.sequence_gaps
             self._sub.close()
         topics = [protocol.Heartbeat.TOPIC] + ([f"verts/{encoding}"] if encoding else [])
+        topics += [protocol.RigWeights.TOPIC] if rig else []
+        self._rig_subscribed = rig
         # Not latest_only: a short queue we drain ourselves keeps dropped and skipped apart (see top).
         self._sub = Subscriber(
             self.connect_endpoint,
@@ -344,6 +349,10 @@ class StreamClient:
             self.counts.heartbeats += 1
             self.latest_heartbeat = msg
             self._note_stream(msg.header, now_ns)
+            return False
+        if isinstance(msg, protocol.RigWeights):
+            if self.describe is not None and self.describe.rig is not None and msg.rig_hash == self.describe.rig.hash:
+                self.latest_weights = msg
             return False
         if not isinstance(msg, protocol.VertexFrame):
             self._own_errors += 1

@@ -90,6 +90,13 @@ def draw_hud(picture: np.ndarray, info: HudInfo) -> np.ndarray:
     return put_lines(picture, lines)
 
 
+def strongest_weights(rig, weights, count: int = 3) -> str:
+    """One HUD line of the rig's strongest weights (largest magnitude first): "rig jawOpen 0.62  ..."."""
+    values = np.asarray(weights, dtype=np.float64)
+    order = np.argsort(-np.abs(values), kind="stable")[:count]
+    return "rig " + "  ".join(f"{rig.targets[i].name} {values[i]:.2f}" for i in order)
+
+
 def heat_colors(error_mm: np.ndarray, max_mm: float) -> np.ndarray:
     """Per-vertex RGB in [0, 1] (V, 3) f32: 0 mm blue, >= max_mm red."""
     if max_mm <= 0:

@@ -20,6 +20,7 @@ from viewer.hud import (
     heat_colors,
     preview_panel,
     side_by_side,
+    strongest_weights,
     vertex_error_mm,
 )
 from viewer.rec import RecPanel, draw_rec_panel
@@ -241,6 +242,9 @@ class LiveView:
             info.latency_ms = self.last_frame.latency_ms
             info.solve_ms = self.last_frame.message.solve_ns / 1e6
             info.confidence = self.last_frame.message.confidence
+        weights, described = self.client.latest_weights, self.client.describe
+        if weights is not None and described is not None and described.rig is not None:
+            info.extra.append(strongest_weights(described.rig, weights.weights))
         if self.client.last_error and info.status != "connected":
             info.extra.append(self.client.last_error[:90])
         return info
