@@ -21,6 +21,7 @@ from tqdm import tqdm
 from common.cli import CONTEXT, Command, Group, config_option, log_options, setup_logging
 from common.config import read_config
 from common.errors import FacecapError, PeerUnavailable
+from common.logs import announce_ready
 from facecap.demo import DemoOptions
 from facecap.demo import demo as run_demo
 from facecap.livelink import DEFAULT_PORT, parse_target, stream_livelink
@@ -38,6 +39,8 @@ ROLES = {  # config section -> node command
     "recorder": "facecap record",
 }
 KEY_ROLES = ("capture", "solver", "viewer", "recorder", "engine")
+ANNOUNCES_READY = {"solver", "recorder"}  # roles whose node logs a `ready` line (common.logs.announce_ready)
+READY_TIMEOUT_S = 180.0  # a solver loading a large model on a busy machine; a recorder waiting for it
 
 
 @click.group(cls=Group, context_settings=CONTEXT)
@@ -92,8 +95,9 @@ def run(shoot: Path, roles: tuple[str, ...], logs: Path, log_level: str, log_jso
 
     Every role's keys are checked against its node's options before anything starts; each node then gets
     its table as its own --config file (LOGS/ROLE.toml). A head-cam machine runs `--role capture`, the GPU
-    machine `--role solver`, the operator screen `--role viewer --role recorder`. Ctrl-C stops them
-    capture-first, so the take closes cleanly.
+    machine `--role solver`, the operator screen `--role viewer --role recorder`. The solver and the recorder
+    are waited for until they announce they are ready before the next role starts, so capture never sends
+    into a chain that is still starting. Ctrl-C stops them capture-first, so the take closes cleanly.
     """
     setup_logging("launcher", log_level, log_json)
     cfg = read_config(shoot)
@@ -103,6 +107,12 @@ def run(shoot: Path, roles: tuple[str, ...], logs: Path, log_level: str, log_jso
             f"{shoot}: unknown section(s) {unknown}; expected {sorted(ROLES)} and [shoot]", param_hint="SHOOT.toml"
         )
     chosen = roles or tuple(r for r in ("solver", "recorder", "viewer", "capture") if r in cfg)
+    if not chosen:  # nothing to start: without this the watch loop below waits on no node for ever
+        raise click.BadParameter(
+            f"{shoot}: no node to start; expected one or more sections of {sorted(ROLES)} "
+            "(see facecap/shoot.example.toml)",
+            param_hint="SHOOT.toml",
+        )
     missing = [r for r in chosen if r not in cfg]
     if missing:
         raise click.BadParameter(f"{shoot}: no [{missing[0]}] section for --role {missing[0]}", param_hint="--role")
@@ -111,11 +121,15 @@ def run(shoot: Path, roles: tuple[str, ...], logs: Path, log_level: str, log_jso
         check_options(ROLES[role], cfg[role], f"{shoot}: [{role}] ")
     nodes = []
     try:
-        for role in order:
+        for i, role in enumerate(order):
             argv = config_argv(ROLES[role], cfg[role], logs / f"{role}.toml", f"{shoot}: [{role}] ")
             nodes.append(Node(role, argv, logs / f"{role}.log").start())
             log.info("started %s: %s  (log %s)", role, " ".join(argv), logs / f"{role}.log")
-            time.sleep(0.5)
+            if role in ANNOUNCES_READY and i + 1 < len(order):
+                # The next role depends on this one: capture must not send frames before the solver
+                # serves and the recorder's subscription has reached it, or the first frames are lost.
+                ready = nodes[-1].wait_ready(READY_TIMEOUT_S)
+                log.info("%s ready: %s", role, " ".join(f"{k}={v}" for k, v in ready.items()))
         while all(n.running for n in nodes):
             time.sleep(0.5)
         ended = [n for n in nodes if not n.running]
@@ -161,6 +175,12 @@ def keys(directory: Path, roles: tuple[str, ...]):
     help="Folder for vertices.pc2, mesh.obj, stream.fcrec and frames.json.",
 )
 @click.option("--encoding", type=click.Choice(["f32", "f16", "pca"]), default="f32", help="Topic to record.")
+@click.option(
+    "--timeout-s",
+    type=click.FloatRange(min=0.1),
+    default=60.0,
+    help="How long to wait for the solver's describe answer on --control before giving up (exit 5).",
+)
 @click.option("--frames", type=click.IntRange(min=1), default=None, help="Stop after N frames.")
 @click.option(
     "--idle-stop-s",
@@ -191,6 +211,7 @@ def record(
     control,
     out_dir,
     encoding,
+    timeout_s,
     frames,
     idle_stop_s,
     curve_secret,
@@ -217,10 +238,12 @@ def record(
             encoding=encoding,
             frames=frames,
             idle_stop_s=idle_stop_s,
+            describe_timeout_s=timeout_s,
             curve=curve,
             progress=bar,
             overwrite=overwrite,
             append=append,
+            on_ready=lambda: announce_ready(log, connect=connect),
         )
     if not result.frames_added:
         raise PeerUnavailable(f"no frame arrived from {connect}; {out_dir} left as it was")
