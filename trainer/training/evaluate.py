@@ -208,13 +208,18 @@ def evaluate_run(
         f"PCA floor {figures['pca_floor_rmse_mm']:.3f}){against_truth} over {figures['frames']} frames; "
         + (
             f"rig floor {figures['rig']['rig_floor_rmse_mm']:.3f} mm, rig through the network "
-            f"{figures['rig']['rig_through_network_rmse_mm']:.3f} mm, weight RMSE {figures['rig']['weights_rmse']}; "
+            f"{figures['rig']['rig_through_network_rmse_mm']:.3f} mm, weight RMSE "
+            f"{_number(figures['rig']['weights_rmse'], 4)}; "
             if "rig" in figures
             else ""
         )
         + f"report {target / f'report{suffix}.md'}"
     )
     return figures
+
+
+def _number(value, digits: int) -> str:
+    return "--" if value is None else f"{value:.{digits}f}"
 
 
 def _frame_label(val, index: int) -> str:
