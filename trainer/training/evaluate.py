@@ -196,8 +196,9 @@ def evaluate_run(
     figures["plots"] = {k: str(v) for k, v in paths.items()}
     write_json(target / f"eval{suffix}.json", figures)
     report = _report(run_dir, card, figures, records)
-    with atomic_write(target / f"report{suffix}.md", "w") as fh:
-        fh.write(report)
+    with atomic_write(target / f"report{suffix}.md", "wb") as fh:
+        # Paths from a non-UTF-8 file system show escaped in a UTF-8 report, instead of stopping it.
+        fh.write(report.encode("utf-8", "backslashreplace"))
     claim.complete([FileRecord.of(target, target / name) for name in (f"report{suffix}.md", f"eval{suffix}.json")])
     against_truth = ""
     if "vs_clean" in figures:
