@@ -23,6 +23,7 @@ from facecap.demo import DemoOptions
 from facecap.demo import demo as run_demo
 from facecap.processes import Node, check_options, config_argv, stop_all
 from facecap.recorder import record_stream
+from facecap.shoot import ROLE_ORDER, plan
 from protocol.curve import CurveClient, generate_keypair
 from protocol.sockets import CONTROL_ENDPOINT, VERTS_ENDPOINT
 
@@ -99,19 +100,20 @@ def run(shoot: Path, roles: tuple[str, ...], logs: Path, log_level: str, log_jso
         raise click.BadParameter(
             f"{shoot}: unknown section(s) {unknown}; expected {sorted(ROLES)} and [shoot]", param_hint="SHOOT.toml"
         )
-    chosen = roles or tuple(r for r in ("solver", "recorder", "viewer", "capture") if r in cfg)
+    chosen = roles or tuple(r for r in ROLE_ORDER if r in cfg)
     missing = [r for r in chosen if r not in cfg]
     if missing:
         raise click.BadParameter(f"{shoot}: no [{missing[0]}] section for --role {missing[0]}", param_hint="--role")
-    order = [r for r in ("solver", "recorder", "viewer", "capture") if r in chosen]
-    for role in order:  # every table checked before the first node starts
-        check_options(ROLES[role], cfg[role], f"{shoot}: [{role}] ")
+    planned = plan(shoot, cfg, chosen)
+    for item in planned:  # every table checked before the first node starts
+        check_options(ROLES[item.role], item.table, f"{shoot}: [{item.name.replace('-', '.', 1)}] ")
     nodes = []
     try:
-        for role in order:
-            argv = config_argv(ROLES[role], cfg[role], logs / f"{role}.toml", f"{shoot}: [{role}] ")
-            nodes.append(Node(role, argv, logs / f"{role}.log").start())
-            log.info("started %s: %s  (log %s)", role, " ".join(argv), logs / f"{role}.log")
+        for item in planned:
+            where = f"{shoot}: [{item.name.replace('-', '.', 1)}] "
+            argv = config_argv(ROLES[item.role], item.table, logs / f"{item.name}.toml", where)
+            nodes.append(Node(item.name, argv, logs / f"{item.name}.log").start())
+            log.info("started %s: %s  (log %s)", item.name, " ".join(argv), logs / f"{item.name}.log")
             time.sleep(0.5)
         while all(n.running for n in nodes):
             time.sleep(0.5)
@@ -160,6 +162,11 @@ def keys(directory: Path, roles: tuple[str, ...]):
 @click.option("--encoding", type=click.Choice(["f32", "f16", "pca"]), default="f32", help="Topic to record.")
 @click.option("--frames", type=click.IntRange(min=1), default=None, help="Stop after N frames.")
 @click.option(
+    "--subject",
+    default=None,
+    help="Record only this actor's frames (hdr.subj), when one stream carries several subjects.",
+)
+@click.option(
     "--idle-stop-s",
     type=click.FloatRange(min=0.1),
     default=None,
@@ -182,7 +189,17 @@ def keys(directory: Path, roles: tuple[str, ...]):
 @log_options
 @config_option()
 def record(
-    connect, control, out_dir, encoding, frames, idle_stop_s, curve_secret, curve_server_key, log_level, log_json
+    connect,
+    control,
+    out_dir,
+    encoding,
+    frames,
+    subject,
+    idle_stop_s,
+    curve_secret,
+    curve_server_key,
+    log_level,
+    log_json,
 ):
     """Record a solver's vertex stream losslessly to a PC2 point cache (+ template OBJ and raw stream)."""
     setup_logging("recorder", log_level, log_json)
@@ -201,6 +218,7 @@ def record(
             idle_stop_s=idle_stop_s,
             curve=curve,
             progress=bar,
+            subject=subject,
         )
     click.echo(
         f"recorded {result.frames} frames to {result.cache_path} (gaps {result.sequence_gaps}, "

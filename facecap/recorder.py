@@ -69,6 +69,7 @@ def record_stream(
     curve=None,
     fps: float = 30.0,
     progress=None,
+    subject: str | None = None,
 ) -> RecorderResult:
     """Record until `frames` frames arrived, no data came for idle_stop_s after the first, or SIGINT/SIGTERM."""
     out_dir = Path(out_dir)
@@ -105,7 +106,7 @@ def record_stream(
     last_data_s = None
     finished = False
     try:
-        with Subscriber(connect, topics=[topic], latest_only=False, curve=curve) as sub:
+        with Subscriber(connect, topics=[topic], latest_only=False, curve=curve, subject=subject) as sub:
             while not stop["now"] and (frames is None or len(seqs) < frames):
                 got = sub.recv_with_bytes(timeout_ms=200)
                 now_s = time.monotonic()

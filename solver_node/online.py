@@ -318,7 +318,10 @@ class OnlineSolver:
         outgoing, e2e_ms = [], []
         for i, frame in enumerate(batch):
             src = frame.header
-            header = Header(self.stream_id, self.seq, src.t_capture_ns, src.t_wall_ns, src.timecode)
+            # The subject is the capture node's (PROTOCOL.md section 4): the vertices are that actor's face.
+            header = Header(
+                self.stream_id, self.seq, src.t_capture_ns, src.t_wall_ns, src.timecode, subject=src.subject
+            )
             t_publish_ns = time.monotonic_ns()
             outgoing += vertex_frames(
                 self.config.encodings,
