@@ -89,6 +89,7 @@ def record_stream(
     overwrite: bool = False,
     append: bool = False,
     on_ready=None,
+    subject: str | None = None,
 ) -> RecorderResult:
     """Record until `frames` frames arrived, no data came for idle_stop_s after the first, or SIGINT/SIGTERM.
 
@@ -106,7 +107,7 @@ def record_stream(
         if earlier is not None:
             _check_same_model(out_dir, earlier, describe)
         return _record(
-            connect, out_dir, describe, earlier, encoding, frames, idle_stop_s, curve, fps, progress, on_ready
+            connect, out_dir, describe, earlier, encoding, frames, idle_stop_s, curve, fps, progress, on_ready, subject
         )
 
 
@@ -144,7 +145,9 @@ def _check_same_model(out_dir: Path, earlier: dict, describe: DescribeReply) -> 
         )
 
 
-def _record(connect, out_dir: Path, describe, earlier, encoding, frames, idle_stop_s, curve, fps, progress, on_ready):
+def _record(
+    connect, out_dir: Path, describe, earlier, encoding, frames, idle_stop_s, curve, fps, progress, on_ready, subject
+):
     vertex_count = describe.rest.shape[0]
     stop = {"now": False}
 
@@ -170,7 +173,7 @@ def _record(connect, out_dir: Path, describe, earlier, encoding, frames, idle_st
     finished = False
     next_note_s = time.monotonic() + WAIT_NOTE_S
     try:
-        with Subscriber(connect, topics=[topic], latest_only=False, curve=curve) as sub:
+        with Subscriber(connect, topics=[topic], latest_only=False, curve=curve, subject=subject) as sub:
             while not stop["now"] and (frames is None or len(seqs) < frames):
                 got = sub.recv_with_bytes(timeout_ms=200)
                 now_s = time.monotonic()
