@@ -453,6 +453,40 @@ def _read_frame_at(take_dir: Path, manifest: dict, index: int, kind: str = "fram
     return Frame(header, image, tuple(manifest["crop"]), tuple(manifest["source_size"]), manifest["name"])
 
 
+def _is_int(value) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
+def _check_manifest_types(path: Path, manifest: dict) -> None:
+    """Every field the reader uses, of the type it uses it as: a wrong one is named, not a traceback later."""
+    shapes = {"crop": 4, "source_size": 2, "image_hw": 2}
+    for key, length in shapes.items():
+        value = manifest[key]
+        if not isinstance(value, list) or len(value) != length or not all(_is_int(v) and v >= 0 for v in value):
+            raise TakeError(f"{path}: field {key!r}: expected {length} non-negative integers, got {value!r}")
+    if manifest.get("raw_shape") is not None:
+        raw = manifest["raw_shape"]
+        if not isinstance(raw, list) or not all(_is_int(v) and v > 0 for v in raw):
+            raise TakeError(f"{path}: field 'raw_shape': expected a list of positive integers, got {raw!r}")
+    if isinstance(manifest["fps"], bool) or not isinstance(manifest["fps"], int | float) or manifest["fps"] <= 0:
+        raise TakeError(f"{path}: field 'fps': expected a positive number, got {manifest['fps']!r}")
+    if not _is_int(manifest["frames_per_segment"]) or manifest["frames_per_segment"] < 1:
+        raise TakeError(f"{path}: field 'frames_per_segment': expected a positive integer")
+    segments = manifest["segments"]
+    if not isinstance(segments, dict):
+        raise TakeError(f"{path}: field 'segments': expected a table of segment lists, got {segments!r}")
+    for kind, listed in segments.items():
+        if not isinstance(listed, list):
+            raise TakeError(f"{path}: field 'segments.{kind}': expected a list of segments")
+        for i, seg in enumerate(listed):
+            ok = isinstance(seg, dict) and isinstance(seg.get("file"), str) and "/" not in seg["file"]
+            if not ok or not _is_int(seg.get("frames", 0)) or not isinstance(seg.get("closed", False), bool):
+                raise TakeError(
+                    f"{path}: field 'segments.{kind}[{i}]': expected {{file: NAME, frames: N, closed: true|false}}, "
+                    f"got {seg!r}"
+                )
+
+
 class TakeReader:
     """Reads a take, closed or cut short by a crash: iterate for protocol.Frame in recording order.
 
@@ -468,8 +502,10 @@ class TakeReader:
             manifest = json.loads(path.read_text())
         except FileNotFoundError:
             raise TakeError(f"{path}: no manifest; is {self.dir} a take recorded by capture-node?") from None
-        except json.JSONDecodeError as error:
+        except (json.JSONDecodeError, UnicodeDecodeError) as error:
             raise TakeError(f"{path}: not valid JSON ({error})") from None
+        if not isinstance(manifest, dict):
+            raise TakeError(f"{path}: expected a JSON object (the take manifest), got a {type(manifest).__name__}")
         if manifest.get("format") != FORMAT:
             raise TakeError(f"{path}: field 'format' is {manifest.get('format')!r}, expected {FORMAT!r}")
         if manifest.get("version") != FORMAT_VERSION:
@@ -479,6 +515,7 @@ class TakeReader:
         for key in ("crop", "source_size", "fps", "image_hw", "frames_per_segment", "segments", "name"):
             if key not in manifest:
                 raise TakeError(f"{path}: field {key!r} missing")
+        _check_manifest_types(path, manifest)
         self.manifest = manifest
         self.problems: list[str] = []
         self._counts = {kind: self._count(kind) for kind in ("frames", "raw") if self._has(kind)}
@@ -496,6 +533,10 @@ class TakeReader:
         segments = self.manifest["segments"].get(kind, [])
         for i, seg in enumerate(segments):
             path = self.dir / seg["file"]
+            if seg.get("closed") and not path.is_file():
+                raise TakeError(
+                    f"{path}: segment missing; {MANIFEST} lists it with {seg['frames']} frames (an incomplete copy?)"
+                )
             if seg.get("closed"):
                 if i != len(segments) - 1 and seg["frames"] != self.manifest["frames_per_segment"]:
                     raise TakeError(
