@@ -48,6 +48,7 @@ class RecView:
     warn_minutes: float = DEFAULT_WARN_MINUTES
 
     frames: int = 0
+    subject: str | None = None  # the capture node's actor (hdr.subj of its replies)
 
     def frames_ok(self, count: int) -> bool:
         return self.frames >= count
@@ -82,6 +83,7 @@ def view_of(reply: RecordReply | None, message: str = "", warn_minutes: float = 
         duration_s=duration,
         circled=reply.circled,
         frames=reply.frames,
+        subject=reply.header.subject,
         next_take=reply.next_take,
         disk_free_bytes=reply.disk_free_bytes,
         minutes_left=minutes,
@@ -204,6 +206,8 @@ def draw_rec_panel(picture: np.ndarray, view: RecView) -> np.ndarray:
         state_rgb, label = GOOD_RGB, "STOPPED"
     if view.reachable:
         take = f"{view.slate} take {view.take}" if view.slate else "no take yet"
+        if view.subject:
+            take = f"{view.subject}: {take}"
         circled = "  (circled)" if view.circled else ""
         first = f"{take}{circled}   TC {view.timecode or '--:--:--:--'}   {_clock(view.duration_s)}"
         offset = int(cv2.getTextSize(label + "   ", FONT, scale, 2)[0][0]) + 30

@@ -31,7 +31,9 @@ def strip_pixels(picture, rgb, rows=70, tolerance=40, width=640):
 
 def test_rec_panel_starts_stops_and_circles_a_take(tmp_path):
     day = tmp_path / "day1"
-    node = capture_node(tmp_path, day, extra=["--preview", "tcp://127.0.0.1:*", "--preview-hz", "10"])
+    node = capture_node(
+        tmp_path, day, extra=["--preview", "tcp://127.0.0.1:*", "--preview-hz", "10", "--subject", "anna"]
+    )
     preview = wait_for_log(node, r"sockets: .*preview (tcp://[\d.]+:\d+)").group(1)
     rest, triangles = face_mesh()
     solver = SolverDouble(describe_reply(rest, triangles, model_id="actorA-quick"))
@@ -50,7 +52,7 @@ def test_rec_panel_starts_stops_and_circles_a_take(tmp_path):
             rec.toggle()  # what the T key does
             tick_until(lambda: rec.view().recording and rec.view().frames_ok(30), "30 frames recording")
             view = rec.view()
-            assert (view.slate, view.take) == ("12A", 1) and view.timecode.startswith("01:00:")
+            assert (view.subject, view.slate, view.take) == ("anna", "12A", 1) and view.timecode.startswith("01:00:")
             assert view.duration_s >= 1.0 and view.minutes_left > 0 and not view.low_disk
             picture = live.tick(10)
             assert strip_pixels(picture, REC_RGB) > 100, "the red REC dot, word and frame"
@@ -73,7 +75,7 @@ def test_rec_panel_starts_stops_and_circles_a_take(tmp_path):
         client.close()
         solver.close()
         node.stop()
-    take = TakeReader(day / "12A_001")
+    take = TakeReader(day / "12A_001" / "anna")
     assert take.state == "closed" and take.frame_count == stopped.frames >= 30
     assert str(take.read(take.frame_count - 1).header.timecode) == str(stopped.tc_end)
 
