@@ -331,6 +331,8 @@ class CaptureNode:
             c.max_take_queue = self.take.max_queue_depth
         if pusher is not None:
             c.pushed = pusher.pushed
+        if self.config.takes is not None:
+            c.recorded = self.config.takes.frames_total
 
     def _finish(self, pusher, failure: Exception | None) -> Exception | None:
         """Close the take first (drain to disk), then let the pusher deliver the backlog."""

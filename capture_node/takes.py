@@ -95,6 +95,7 @@ class DayTakes:
         self._control_lock = threading.Lock()  # one control request at a time
         self._current: _Recording | None = None
         self._last: TakeRow | None = self.log.rows[-1] if self.log.rows else None
+        self._finished_frames = 0
 
     # --- the capture loop's side --------------------------------------------------------------
 
@@ -139,6 +140,11 @@ class DayTakes:
 
     def disk_free_bytes(self) -> int:
         return shutil.disk_usage(self.day_dir).free
+
+    @property
+    def frames_total(self) -> int:
+        """Frames recorded by this node run, every take together (the capture counts' "recorded")."""
+        return self._finished_frames + self.frames
 
     @property
     def frames(self) -> int:
@@ -274,6 +280,7 @@ class DayTakes:
             tc_end=str(current.last_tc) if current.last_tc else "",
             duration_s=round(frames / fps, 3) if fps else 0.0,
         )
+        self._finished_frames += frames
         self.log.put(row)
         self._last = row
         self.on_event(f"take {row.directory} {row.state}: {frames} frames, {row.tc_start} - {row.tc_end}")

@@ -114,6 +114,8 @@ def test_three_takes_in_one_run_each_complete_and_logged(tmp_path):
         client.close()
         node.stop()
     assert node.process.returncode == 0, node.log_tail()
+    total = first.frames + second.frames + third.frames
+    assert f"recorded {total} in" in node.log_path.read_text(), "the run's count is every take's frames"
 
     seqs = [check_take(day / r.directory, r.frames) for r in (first, second, third)]
     assert seqs[0][-1] < seqs[1][0] and seqs[1][-1] < seqs[2][0], "one stream, takes in order"
