@@ -146,18 +146,7 @@ def _check_same_model(out_dir: Path, earlier: dict, describe: DescribeReply) -> 
 
 
 def _record(
-    connect,
-    out_dir: Path,
-    describe,
-    earlier,
-    encoding,
-    frames,
-    idle_stop_s,
-    curve,
-    fps,
-    progress,
-    on_ready,
-    subject=None,
+    connect, out_dir: Path, describe, earlier, encoding, frames, idle_stop_s, curve, fps, progress, on_ready, subject
 ):
     vertex_count = describe.rest.shape[0]
     stop = {"now": False}
