@@ -328,7 +328,10 @@ class OnlineSolver:
         outgoing, e2e_ms = [], []
         for i, frame in enumerate(batch):
             src = frame.header
-            header = Header(self.stream_id, self.seq, src.t_capture_ns, src.t_wall_ns, src.timecode)
+            # The subject is the capture node's (PROTOCOL.md section 4): the vertices are that actor's face.
+            header = Header(
+                self.stream_id, self.seq, src.t_capture_ns, src.t_wall_ns, src.timecode, subject=src.subject
+            )
             t_s = frame_time_s(src) if self.rig is not None or self._vertex_filter is not None else 0.0
             solved = vertices[i] if self._vertex_filter is None else self._vertex_filter(vertices[i], t_s)
             t_publish_ns = time.monotonic_ns()

@@ -45,6 +45,8 @@ LAZY_OWN = {
     ("bench/solver.py", "trainer.training.networks"): "torch",
     ("bench/solver.py", "trainer.training.quantize"): "torch",
     ("bench/rig.py", "trainer.training.export"): "torch",
+    # `facecap livelink-demo` decodes its capture with pylivelinkface (the dev extra); the CLI starts without it.
+    ("facecap/cli.py", "facecap.livelink_demo"): "pylivelinkface",
     # The GPU check exports its model and runs torch reference rows; `python -m bench gpu -h` starts without torch.
     ("bench/gpu.py", "trainer.training.export"): "torch",
     ("bench/gpu.py", "trainer.training.networks"): "torch",
