@@ -58,6 +58,11 @@ def batch_command(model_path, video, out, *extra):
         "--no-progress",
         "--threads",
         "1",
+        # the references are onnxruntime fp32 in this process, compared bit for bit (auto may pick OpenVINO)
+        "--provider",
+        "cpu",
+        "--precision",
+        "fp32",
         *extra,
     ]
 
