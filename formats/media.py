@@ -165,6 +165,7 @@ class OpenCVVideo(FrameSource):
         self.fps = float(self._cap.get(cv2.CAP_PROP_FPS))
         self.size = (int(self._cap.get(cv2.CAP_PROP_FRAME_WIDTH)), int(self._cap.get(cv2.CAP_PROP_FRAME_HEIGHT)))
         self._next = 0
+        self.seek_fallbacks = 0  # seeks that missed their frame and were redone by decoding from the start
         if self.frame_count <= 0 or self.size[0] <= 0:
             self.close()
             raise MediaError(path, "OpenCV reports no frames or no frame size")
@@ -173,7 +174,8 @@ class OpenCVVideo(FrameSource):
         wanted = self._range(start, stop, step)
         if not wanted:
             return
-        if self._next != wanted.start:
+        seeked = self._next != wanted.start
+        if seeked:
             self._cap.set(cv2.CAP_PROP_POS_FRAMES, wanted.start)
             self._next = wanted.start
         for index in wanted:
@@ -185,7 +187,33 @@ class OpenCVVideo(FrameSource):
             if not ok or frame is None:
                 raise _truncated(self, index)
             self._next += 1
+            if seeked:
+                seeked = False
+                if not self._landed_on(index):
+                    frame = self._decode_from_start(index)
             yield frame
+
+    def _landed_on(self, index: int) -> bool:
+        """Whether the frame just read after a seek is frame `index`, judged by its timestamp. OpenCV seeks to
+        the keyframe before the target and decodes forward counting frames by timestamp, which is exact for
+        constant-rate footage; a variable-rate or oddly stamped file can land a frame or more away."""
+        stamp_ms = self._cap.get(cv2.CAP_PROP_POS_MSEC)
+        frame_ms = 1000.0 / self.fps if self.fps > 0 else 0.0
+        return frame_ms > 0 and abs(stamp_ms - index * frame_ms) < 0.5 * frame_ms
+
+    def _decode_from_start(self, index: int) -> np.ndarray:
+        """Frame `index` by decoding every frame before it: slow, but counts frames instead of trusting stamps."""
+        self.seek_fallbacks += 1
+        self._cap.release()
+        self._cap = cv2.VideoCapture(str(self.path), cv2.CAP_FFMPEG)
+        for skipped in range(index):
+            if not self._cap.grab():
+                raise _truncated(self, skipped)
+        ok, frame = self._cap.read()
+        if not ok or frame is None:
+            raise _truncated(self, index)
+        self._next = index + 1
+        return frame
 
     def verify(self, progress=None) -> int:
         self._cap.set(cv2.CAP_PROP_POS_FRAMES, 0)

@@ -50,6 +50,6 @@ fi
 # torch first and exactly pinned: this release is a local CPU wheel on the project's machines, and
 # installing it before the project means no later resolver step can reach for a CUDA build.
 .venv/bin/python -m pip install -q "torch==2.13.0"
-.venv/bin/python -m pip install -q -e ".[trainer,depthai,usd,dev]"
+.venv/bin/python -m pip install -q -e ".[trainer,depthai,usd,farm,dev]"
 echo "$want" > "$stamp"
 echo "setup: done ($(.venv/bin/python -c 'import torch, onnxruntime; print("torch", torch.__version__, "| onnxruntime", onnxruntime.__version__)'))"

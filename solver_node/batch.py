@@ -62,12 +62,15 @@ def parse_formats(text: str) -> list[str]:
 # --- inputs ---------------------------------------------------------------------------------------
 
 
-class _Input:
-    """One input, seen as a sequence of preprocessed (H, W) uint8 images: frame_count and iter(start)."""
+class SolveInput:
+    """One input, seen as a sequence of preprocessed (H, W) uint8 images: frame_count and iter(start, stop).
 
-    def __init__(self, path: Path, model: SolverModel, crop=None):
+    Opened from the model card alone (input size, crop, source size), so the farm's driver can check inputs
+    without an onnxruntime session of its own."""
+
+    def __init__(self, path: Path, card, crop=None):
         self.path = path
-        self.hw = tuple(model.input_hw)
+        self.hw = tuple(card.input_hw)
         self._take = None
         self._source = None
         if path.is_dir() and _is_take(path):
@@ -97,12 +100,12 @@ class _Input:
                 raise BatchError(str(error)) from None
             self.frame_count = self._source.frame_count
             self.fps = self._source.fps
-            self.crop = tuple(crop) if crop else tuple(model.card.crop)
+            self.crop = tuple(crop) if crop else tuple(card.crop)
             size = tuple(self._source.size)
-            if crop is None and size != tuple(model.card.source_size):
+            if crop is None and size != tuple(card.source_size):
                 raise BatchError(
                     f"{path}: frames are {size[0]}x{size[1]} but the model was trained on "
-                    f"{model.card.source_size[0]}x{model.card.source_size[1]} footage (card source_size)"
+                    f"{card.source_size[0]}x{card.source_size[1]} footage (card source_size)"
                     f" with crop {self.crop}; pass --crop x,y,w,h for this footage"
                 )
             x, y, w, h = self.crop
@@ -115,19 +118,24 @@ class _Input:
             self._source = None
         self.name = path.stem if path.is_file() else path.name
 
-    def iter(self, start: int):
+    def iter(self, start: int, stop: int | None = None):
+        stop = self.frame_count if stop is None else min(stop, self.frame_count)
         if self._take is not None:
+            index = start
             for frame in self._take.iter(start, kind=self._kind):
+                if index >= stop:
+                    return
                 image = frame.image
                 if self._kind == "raw":
                     image = preprocess(image, self.crop, self.hw)
                 elif image.ndim == 3:
                     image = image[:, :, 0]
                 yield image
+                index += 1
         else:
             self._source = open_frames(self.path)
             try:
-                for frame in self._source.iter(start):
+                for frame in self._source.iter(start, stop):
                     yield preprocess(frame, self.crop, self.hw)
             finally:
                 self.close()
@@ -142,26 +150,49 @@ def _is_take(path: Path) -> bool:
     return (path / MANIFEST).is_file()
 
 
-def _producer(source: _Input, start: int, batch_size: int, out: queue.Queue, stop: threading.Event):
-    """Decode + preprocess into (first_index, images (N, H, W)) batches; None at the end, an exception on error."""
+def frame_batches(source: SolveInput, start: int, stop: int | None, batch_size: int):
+    """(first_index, images (N, H, W)) batches of frames start..stop: batch and farm cut frames into the same
+    batches, so the same frames meet the same onnxruntime runs and the vertices come out bit-identical."""
+    images, first, index = [], start, start
+    for image in source.iter(start, stop):
+        images.append(image)
+        index += 1
+        if len(images) == batch_size:
+            yield first, np.stack(images)
+            images, first = [], index
+    if images:
+        yield first, np.stack(images)
+
+
+def _producer(source: SolveInput, start: int, batch_size: int, out: queue.Queue, stop: threading.Event):
+    """frame_batches into a queue; None at the end, an exception on error."""
     try:
-        images, first, index = [], start, start
-        for image in source.iter(start):
+        for item in frame_batches(source, start, None, batch_size):
             if stop.is_set():
                 return
-            images.append(image)
-            index += 1
-            if len(images) == batch_size:
-                out.put((first, np.stack(images)))
-                images, first = [], index
-        if images:
-            out.put((first, np.stack(images)))
+            out.put(item)
         out.put(None)
     except Exception as error:  # handed to the solving thread, which reports it with the file name
         out.put(error)
 
 
 # --- solving --------------------------------------------------------------------------------------
+
+
+def open_inputs(inputs: list[Path], card, crop, formats) -> list[SolveInput]:
+    """Every input opened and checked before any is solved: a night's batch must not fail at its first write."""
+    sources = [SolveInput(Path(p), card, crop) for p in inputs]
+    names = [s.name for s in sources]
+    duplicates = sorted({n for n in names if names.count(n) > 1})
+    if duplicates:
+        raise BatchError(f"inputs {duplicates} would write the same output names; give them distinct names")
+    if "usd" in formats:
+        try:
+            for source in sources:
+                require_usd(source.frame_count, card.vertex_count, str(source.path))
+        except PointCacheError as error:
+            raise BatchError(str(error)) from None
+    return sources
 
 
 def solve_inputs(
@@ -177,17 +208,7 @@ def solve_inputs(
 ) -> list[BatchResult]:
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    sources = [_Input(Path(p), model, crop) for p in inputs]
-    names = [s.name for s in sources]
-    duplicates = sorted({n for n in names if names.count(n) > 1})
-    if duplicates:
-        raise BatchError(f"inputs {duplicates} would write the same output names; give them distinct names")
-    if "usd" in formats:  # before any solving: a night's batch must not fail at its first write
-        try:
-            for source in sources:
-                require_usd(source.frame_count, model.card.vertex_count, str(source.path))
-        except PointCacheError as error:
-            raise BatchError(str(error)) from None
+    sources = open_inputs(inputs, model.card, crop, formats)
     if batch_size <= 0:
         gpu = model.provider != "CPUExecutionProvider"
         batch_size = model.choose_batch_size(GPU_BATCH_CANDIDATES if gpu else CPU_BATCH_CANDIDATES)
@@ -203,12 +224,12 @@ def solve_inputs(
 
 
 def _solve_one(
-    model, source: _Input, out_dir: Path, batch_size: int, formats: list[str], restart: bool, progress: bool
+    model, source: SolveInput, out_dir: Path, batch_size: int, formats: list[str], restart: bool, progress: bool
 ) -> BatchResult:
     pc2_path = out_dir / f"{source.name}.pc2"
-    outputs = _output_paths(out_dir, source.name, formats)
+    outputs = output_paths(out_dir, source.name, formats)
     result = BatchResult(source.path, source.frame_count, outputs)
-    if not restart and all(_complete(p, source.frame_count) for p in outputs):
+    if not restart and outputs_complete(outputs, source.frame_count):
         log.info(
             "%s: already solved (%d frames in %s); skipping",
             source.path,
@@ -281,14 +302,24 @@ def _solve_one(
     finally:
         bar.close()
         producer.join(timeout=5)
+    finish_outputs(model.card, pc2_path, source, formats)
+    log.info("%s: %d frames -> %s", source.path, source.frame_count, ", ".join(map(str, outputs)))
+    return result
+
+
+def finish_outputs(card, pc2_path: Path, source: SolveInput, formats: list[str]) -> None:
+    """From a closed PC2 of every frame: check it holds one sample per input frame, write the other formats
+    beside it, and drop the PC2 where it was only the journal."""
     written = read_pc2_header(pc2_path)["sample_count"]
     if written != source.frame_count:
         raise BatchError(f"{pc2_path}: {written} samples after closing, expected {source.frame_count}")
-    _write_derived(model, pc2_path, out_dir, source.name, formats, source.fps)
+    write_derived(card, pc2_path, pc2_path.parent, source.name, formats, source.fps)
     if "pc2" not in formats:
         pc2_path.unlink()
-    log.info("%s: %d frames -> %s", source.path, source.frame_count, ", ".join(map(str, outputs)))
-    return result
+
+
+def outputs_complete(outputs: list[Path], frame_count: int) -> bool:
+    return all(_complete(p, frame_count) for p in outputs)
 
 
 def _complete(path: Path, frame_count: int) -> bool:
@@ -308,7 +339,7 @@ def _complete(path: Path, frame_count: int) -> bool:
         return False
 
 
-def _output_paths(out_dir: Path, name: str, formats: list[str]) -> list[Path]:
+def output_paths(out_dir: Path, name: str, formats: list[str]) -> list[Path]:
     paths = {
         "pc2": out_dir / f"{name}.pc2",
         "npy": out_dir / f"{name}.npy",
@@ -318,12 +349,12 @@ def _output_paths(out_dir: Path, name: str, formats: list[str]) -> list[Path]:
     return [paths[f] for f in formats]
 
 
-def _write_derived(model, pc2_path: Path, out_dir: Path, name: str, formats: list[str], fps: float) -> None:
+def write_derived(card, pc2_path: Path, out_dir: Path, name: str, formats: list[str], fps: float) -> None:
     """The .npy, OBJ sequence and USD, from the finished PC2 (memory-mapped, chunked: never the whole shot
     in RAM, except inside USD's own writer, whose size require_usd bounded)."""
     vertices = read_pc2(pc2_path)
     if "npy" in formats:
-        writer = NpyStreamWriter(out_dir / f"{name}.npy", model.card.vertex_count)
+        writer = NpyStreamWriter(out_dir / f"{name}.npy", card.vertex_count)
         try:
             for i in range(0, len(vertices), NPY_COPY_FRAMES):
                 writer.append(vertices[i : i + NPY_COPY_FRAMES])
@@ -331,7 +362,6 @@ def _write_derived(model, pc2_path: Path, out_dir: Path, name: str, formats: lis
         except BaseException:
             writer.abandon()
             raise
-    card = model.card
     mesh = Mesh(card.rest, card.triangles.astype(np.int32), card.mask.astype(bool), dict(card.regions))
     if "obj" in formats:
         write_obj_sequence(out_dir / f"{name}_obj", vertices, mesh, overwrite=True)

@@ -1,6 +1,6 @@
-"""`solver-node online | batch`: the solver's command line (click), with a TOML config whose values flags override.
+"""`solver-node online | batch | farm`: the command line (click), with a TOML config whose values flags override.
 
-Config file (--config, common.config): top-level keys for the command given it, an [online] or [batch]
+Config file (--config, common.config): top-level keys for the command given it, an [online], [batch] or [farm]
 table for that command; keys are the long option names (`max-batch` or `max_batch`). This module only
 parses options and wires the parts together; it must never hold solving logic of its own.
 """
@@ -18,6 +18,8 @@ from formats.preprocess import Crop, PreprocessError
 from protocol.curve import CurveClient, CurveServer
 from protocol.sockets import CONTROL_ENDPOINT, FRAMES_ENDPOINT, VERTS_ENDPOINT
 from solver_node.batch import parse_formats, solve_inputs
+from solver_node.farm.chunks import DEFAULT_CHUNK_FRAMES
+from solver_node.farm.driver import ADDRESS_HELP, farm_inputs
 from solver_node.frames import parse_encodings
 from solver_node.model import PROVIDER_ORDER, SessionTuning, SolverModel, choose_int8_model
 from solver_node.online import OnlineConfig, OnlineSolver
@@ -240,34 +242,58 @@ def online(
         raise FacecapError("a solver thread failed (see the log above); the node stopped")
 
 
+def _batch_io(function):
+    """Inputs and outputs shared by batch and farm: the same footage in, the same caches out."""
+    options = [
+        click.argument("inputs", nargs=-1, required=True, type=click.Path(exists=True)),
+        click.option("--out", "out_dir", required=True, type=click.Path(file_okay=False), help="Output folder."),
+        click.option(
+            "--batch",
+            "batch_size",
+            type=click.IntRange(0, 4096),
+            default=0,
+            help="Frames per inference run; 0 = measure a few sizes and take the fastest.",
+        ),
+        click.option(
+            "--formats",
+            default="pc2,npy",
+            help="Comma-separated outputs: pc2, npy, obj (OBJ sequence), usd (.usdc mesh cache; usd-core).",
+        ),
+        click.option("--restart", is_flag=True, help="Ignore partial results of an interrupted run and start over."),
+        click.option(
+            "--crop",
+            default=None,
+            metavar="X,Y,W,H",
+            help="Crop rectangle in source pixels for footage not shot at the card's source size "
+            "(default: the model card's crop).",
+        ),
+    ]
+    for option in reversed(options):
+        function = option(function)
+    return function
+
+
+def _parse_batch_io(formats, crop):
+    try:
+        format_list = parse_formats(formats)
+    except ValueError as error:
+        raise click.BadParameter(str(error), param_hint="--formats") from None
+    crop_rect = None
+    if crop is not None:
+        try:
+            crop_rect = Crop.parse(crop).as_tuple()
+        except PreprocessError as error:
+            raise click.BadParameter(str(error), param_hint="--crop") from None
+    return format_list, crop_rect
+
+
 @main.command(
     cls=Command,
     context_settings=CONTEXT,
     interrupted="solved frames are kept in the .partial files; rerun the same command to resume",
 )
 @_common
-@click.argument("inputs", nargs=-1, required=True, type=click.Path(exists=True))
-@click.option("--out", "out_dir", required=True, type=click.Path(file_okay=False), help="Output folder.")
-@click.option(
-    "--batch",
-    "batch_size",
-    type=click.IntRange(0, 4096),
-    default=0,
-    help="Frames per inference run; 0 = measure a few sizes and take the fastest.",
-)
-@click.option(
-    "--formats",
-    default="pc2,npy",
-    help="Comma-separated outputs: pc2, npy, obj (OBJ sequence), usd (.usdc mesh cache; usd-core).",
-)
-@click.option("--restart", is_flag=True, help="Ignore partial results of an interrupted run and start over.")
-@click.option(
-    "--crop",
-    default=None,
-    metavar="X,Y,W,H",
-    help="Crop rectangle in source pixels for footage not shot at the card's source size "
-    "(default: the model card's crop).",
-)
+@_batch_io
 @click.option("--progress/--no-progress", default=True, help="Show a progress bar per input.")
 def batch(
     model_path,
@@ -289,16 +315,7 @@ def batch(
 ):
     """Solve every frame of videos, image sequences or recorded takes, in order, into point caches."""
     setup_logging("solver", log_level, log_json)
-    try:
-        format_list = parse_formats(formats)
-    except ValueError as error:
-        raise click.BadParameter(str(error), param_hint="--formats") from None
-    crop_rect = None
-    if crop is not None:
-        try:
-            crop_rect = Crop.parse(crop).as_tuple()
-        except PreprocessError as error:
-            raise click.BadParameter(str(error), param_hint="--crop") from None
+    format_list, crop_rect = _parse_batch_io(formats, crop)
     model = _open_model(model_path, int8_path, precision, provider, threads, spin, expect_topology)
     results = solve_inputs(
         model,
@@ -312,6 +329,84 @@ def batch(
     )
     for result in results:
         click.echo(f"{result.source}: {result.frames} frames -> {', '.join(str(p) for p in result.outputs)}")
+
+
+@main.command(
+    cls=Command,
+    context_settings=CONTEXT,
+    interrupted="finished chunks are kept under OUT/<name>.chunks; rerun the same command to resume",
+)
+@_common
+@_batch_io
+@click.option("--address", default="local", metavar="ADDRESS", help=f"Ray cluster: {ADDRESS_HELP}.")
+@click.option(
+    "--chunk-frames",
+    type=click.IntRange(1, 1_000_000),
+    default=DEFAULT_CHUNK_FRAMES,
+    help="Frames per chunk (rounded up to whole batches); one long take spreads over many workers.",
+)
+@click.option(
+    "--workers",
+    type=click.IntRange(0, 100_000),
+    default=0,
+    help="Ray actors to start; 0 = as many as the cluster fits.",
+)
+@click.option(
+    "--cpus-per-worker",
+    type=click.FloatRange(0.1, 256),
+    default=1.0,
+    help="CPUs Ray reserves for each worker (its onnxruntime threads unless --threads).",
+)
+@click.option("--progress/--no-progress", default=True, help="Show one progress bar for the whole job.")
+def farm(
+    model_path,
+    int8_path,
+    precision,
+    provider,
+    threads,
+    spin,
+    expect_topology,
+    log_level,
+    log_json,
+    inputs,
+    out_dir,
+    batch_size,
+    formats,
+    restart,
+    crop,
+    address,
+    chunk_frames,
+    workers,
+    cpus_per_worker,
+    progress,
+):
+    """Solve like batch, spread over a Ray cluster in chunks of frames; the same output bytes as batch."""
+    setup_logging("solver", log_level, log_json)
+    format_list, crop_rect = _parse_batch_io(formats, crop)
+    report = farm_inputs(
+        model_path,
+        [Path(p) for p in inputs],
+        Path(out_dir),
+        address=address,
+        chunk_frames=chunk_frames,
+        batch_size=batch_size,
+        formats=format_list,
+        restart=restart,
+        crop=crop_rect,
+        provider=provider,
+        precision=precision,
+        int8_path=int8_path,
+        threads=threads,
+        spin=spin,
+        expect_topology=expect_topology,
+        workers=workers,
+        cpus_per_worker=cpus_per_worker,
+        progress=progress,
+    )
+    for result in report.results:
+        done = "already solved" if result.skipped else "frames ->"
+        click.echo(f"{result.source}: {result.frames} {done} {', '.join(str(p) for p in result.outputs)}")
+    click.echo(report.summary())
 
 
 if __name__ == "__main__":

@@ -29,6 +29,9 @@ THIRD_PARTY = {
     "formats": {"av", "cv2", "numpy", "onnxruntime", "pxr"},
 }
 NEVER_IN_NODES = {"torch"}  # the live nodes run on machines without it
+# Ray (the `farm` extra) only where the farm lives, and there only inside functions (LAZY_THIRD_PARTY), so
+# `solver-node online | batch` import and run on machines without it.
+RAY_ONLY_UNDER = ("solver_node/farm/", "bench/")
 # Optional heavy dependencies a machine may lack: the only third-party imports allowed inside functions.
 LAZY_THIRD_PARTY = {"torch", "pxr", "depthai", "openvino", "ray", "bpy"}
 # Function-level imports of our own modules, each with its reason. Anything else goes at the top.
@@ -74,6 +77,14 @@ def third_party_violations(root=ROOT) -> list[str]:
     return bad
 
 
+def ray_violations(root=ROOT) -> list[str]:
+    return [
+        f"{i.source}:{i.line}: {i.module} imported outside {list(RAY_ONLY_UNDER)}"
+        for i in all_imports(root)
+        if i.module.split(".")[0] == "ray" and not str(i.source).startswith(RAY_ONLY_UNDER)
+    ]
+
+
 def nested_violations(root=ROOT) -> list[str]:
     bad = []
     for i in all_imports(root):
@@ -105,6 +116,11 @@ def test_low_layers_import_only_their_third_party_packages():
     assert not bad, "\n".join(bad)
 
 
+def test_ray_is_imported_only_by_the_farm():
+    bad = ray_violations()
+    assert not bad, "\n".join(bad)
+
+
 def test_imports_sit_at_the_top_unless_listed():
     bad = nested_violations()
     assert not bad, "\n".join(bad)
@@ -123,6 +139,7 @@ def test_each_rule_names_the_file_and_line_of_a_breach(tmp_path):
         "import numpy\n\n\ndef synth():\n    from trainer.actordir import load_actor\n    import cv2\n"
     )
     (tmp_path / "formats" / "mesh.py").write_text("import torch\nfrom solver_node.model import SolverModel\n")
+    (tmp_path / "solver_node" / "batch.py").write_text("def farm():\n    import ray\n")
     assert sorted(edge_violations(tmp_path)) == [
         "capture_node/sources.py:5: capture_node imports trainer.actordir; capture_node may import only "
         "['common', 'formats', 'protocol']",
@@ -131,6 +148,7 @@ def test_each_rule_names_the_file_and_line_of_a_breach(tmp_path):
     assert third_party_violations(tmp_path) == [
         "formats/mesh.py:1: formats imports torch (allowed: ['av', 'cv2', 'numpy', 'onnxruntime', 'pxr'])"
     ]
+    assert ray_violations(tmp_path) == ["solver_node/batch.py:2: ray imported outside ['solver_node/farm/', 'bench/']"]
     assert nested_violations(tmp_path) == [
         "capture_node/sources.py:5: `trainer.actordir` imported inside a function; move it to the top",
         "capture_node/sources.py:6: `cv2` imported inside a function; only "

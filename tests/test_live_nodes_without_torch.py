@@ -1,6 +1,6 @@
-"""The live nodes install and run on set machines that have no torch: with torch made unimportable,
-every live module imports, every live command's help (which loads its subcommands) works, and the paths
-that load modules late (a `synth:` source, USD output of `solver-node batch`) run end to end."""
+"""The live nodes install and run on set machines that have no torch: with torch (and Ray, the farm extra) made
+unimportable, every live module imports, every live command's help (which loads its subcommands) works, and the
+paths that load modules late (a `synth:` source, USD output of `solver-node batch`) run end to end."""
 
 import subprocess
 import sys
@@ -23,6 +23,7 @@ LIVE_MODULES = [
     "solver_node.online",
     "solver_node.batch",
     "solver_node.model",
+    "solver_node.farm.driver",
     "viewer.cli",
     "viewer.live",
     "viewer.window",
@@ -34,6 +35,7 @@ LIVE_COMMANDS = [
     ("capture_node.cli", ["check-crop", "--help"]),
     ("solver_node.cli", ["online", "--help"]),
     ("solver_node.cli", ["batch", "--help"]),
+    ("solver_node.cli", ["farm", "--help"]),
     ("viewer.cli", ["--help"]),
     ("viewer.cli", ["strip", "--help"]),
 ]
@@ -44,6 +46,7 @@ def test_live_modules_and_commands_work_with_torch_unimportable():
         [
             "import importlib, sys",
             "sys.modules['torch'] = None  # any `import torch` now raises ImportError",
+            "sys.modules['ray'] = None  # the farm extra: only `solver-node farm` itself may need it",
             f"for name in {LIVE_MODULES!r}:",
             "    importlib.import_module(name)",
             f"for module, args in {LIVE_COMMANDS!r}:",
