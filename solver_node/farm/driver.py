@@ -21,6 +21,7 @@ from pathlib import Path
 
 from tqdm import tqdm
 
+from common.ownership import OutputLock
 from formats.model_file import read_card
 from formats.pointcache import PC2Writer
 from solver_node.batch import (
@@ -31,11 +32,11 @@ from solver_node.batch import (
     finish_outputs,
     open_inputs,
     output_paths,
-    outputs_complete,
 )
 from solver_node.farm.chunks import DEFAULT_CHUNK_FRAMES, Chunk, ChunkStore, chunk_frames_for, plan_chunks
 from solver_node.farm.worker import ChunkSolver, FarmError, WorkerSpec
 from solver_node.model import ModelError, check_card, int8_sibling
+from solver_node.owned_cache import OwnedCache
 
 log = logging.getLogger("solver_node.farm")
 
@@ -77,7 +78,7 @@ def farm_inputs(
     chunk_frames: int = DEFAULT_CHUNK_FRAMES,
     batch_size: int = 0,
     formats=("pc2", "npy"),
-    restart: bool = False,
+    overwrite: bool = False,
     crop=None,
     provider: str = "auto",
     precision: str = "auto",
@@ -97,47 +98,53 @@ def farm_inputs(
     card = read_card(model_path)
     check_card(card, model_path, expect_topology, None)
     formats = list(formats)
-    sources = open_inputs([Path(p).resolve() for p in inputs], card, crop, formats)
-    report = FarmReport()
-    todo = []
-    for source in sources:
-        outputs = output_paths(out_dir, source.name, formats)
-        if not restart and outputs_complete(outputs, source.frame_count):
-            log.info("%s: already solved (%d frames); skipping", source.path, source.frame_count)
-            report.results.append(BatchResult(source.path, source.frame_count, outputs, skipped=True))
-        else:
-            todo.append(source)
-    if not todo:
+    with OutputLock(out_dir, "solver-node farm"):  # one writer per folder, as for batch
+        sources = open_inputs([Path(p).resolve() for p in inputs], card, crop, formats)
+        report = FarmReport()
+        _connect(ray, address)
+        try:
+            gpu_count = int(ray.cluster_resources().get("GPU", 0))
+            provider_key = provider if provider != "auto" else ("cuda" if gpu_count else "cpu")
+            int8 = _int8_for(model_path, int8_path, precision, provider_key)
+            spec = WorkerSpec(str(model_path), int8, provider_key, threads, spin, crop)
+            # The outputs' producer is the model file that runs, as in batch mode (the same bytes come out, so a
+            # batch rerun skips a farm's finished cache and the other way round); another producer's is refused.
+            run_model = RunModel(card, Path(int8 or model_path))
+            owned, todo = {}, []
+            for source in sources:
+                outputs = output_paths(out_dir, source.name, formats)
+                cache = OwnedCache(out_dir, source.name, run_model, source.path, source.crop, outputs, overwrite)
+                if cache.already_solved():
+                    log.info("%s: already solved (%d frames); skipping", source.path, source.frame_count)
+                    report.results.append(BatchResult(source.path, source.frame_count, outputs, skipped=True))
+                else:
+                    owned[source.name] = cache
+                    todo.append(source)
+            if not todo:
+                return report
+            actors = _start_workers(ray, spec, workers, cpus_per_worker, provider_key != "cpu")
+            report.workers = _gather(ray, [a.info.remote() for a in actors], "starting the workers")
+            for info in report.workers:
+                log.info("%s: %s, %d intra-op threads", info["where"], info["provider"], info["threads"])
+            if batch_size <= 0:
+                candidates = list(CPU_BATCH_CANDIDATES if provider_key == "cpu" else GPU_BATCH_CANDIDATES)
+                batch_size = _gather(ray, [actors[0].choose_batch_size.remote(candidates)], "measuring")[0]
+                log.info("batch size %d (fastest measured on %s)", batch_size, report.workers[0]["where"])
+            _gather(ray, [a.warm_up.remote(batch_size) for a in actors], "warming up")
+            report.batch_size = batch_size
+            report.chunk_frames = chunk_frames_for(chunk_frames, batch_size)
+            _run(ray, actors, spec, todo, owned, out_dir, formats, card, overwrite, report, progress)
+        finally:
+            ray.shutdown()
         return report
-    out_dir.mkdir(parents=True, exist_ok=True)
 
-    _connect(ray, address)
-    try:
-        gpu_count = int(ray.cluster_resources().get("GPU", 0))
-        provider_key = provider if provider != "auto" else ("cuda" if gpu_count else "cpu")
-        spec = WorkerSpec(
-            str(model_path),
-            _int8_for(model_path, int8_path, precision, provider_key),
-            provider_key,
-            threads,
-            spin,
-            crop,
-        )
-        actors = _start_workers(ray, spec, workers, cpus_per_worker, provider_key != "cpu")
-        report.workers = _gather(ray, [a.info.remote() for a in actors], "starting the workers")
-        for info in report.workers:
-            log.info("%s: %s, %d intra-op threads", info["where"], info["provider"], info["threads"])
-        if batch_size <= 0:
-            candidates = list(CPU_BATCH_CANDIDATES if provider_key == "cpu" else GPU_BATCH_CANDIDATES)
-            batch_size = _gather(ray, [actors[0].choose_batch_size.remote(candidates)], "measuring")[0]
-            log.info("batch size %d (fastest measured on %s)", batch_size, report.workers[0]["where"])
-        _gather(ray, [a.warm_up.remote(batch_size) for a in actors], "warming up")
-        report.batch_size = batch_size
-        report.chunk_frames = chunk_frames_for(chunk_frames, batch_size)
-        _run(ray, actors, spec, todo, out_dir, formats, card, restart, report, progress)
-    finally:
-        ray.shutdown()
-    return report
+
+@dataclass
+class RunModel:
+    """What solver_node.owned_cache needs of a model without loading a session on the driver."""
+
+    card: object
+    run_path: Path
 
 
 def _connect(ray, address: str) -> None:
@@ -209,7 +216,7 @@ def _reason(error) -> str:
     return next((line for line in reversed(text) if line.strip()), type(error).__name__)
 
 
-def _run(ray, actors, spec, sources: list[SolveInput], out_dir, formats, card, restart, report, progress) -> None:
+def _run(ray, actors, spec, sources: list[SolveInput], owned, out_dir, formats, card, overwrite, report, progress):
     from ray.exceptions import ActorDiedError, ActorUnavailableError, RayActorError, RayTaskError, WorkerCrashedError
 
     lost = (ActorDiedError, ActorUnavailableError, RayActorError, WorkerCrashedError)
@@ -229,7 +236,7 @@ def _run(ray, actors, spec, sources: list[SolveInput], out_dir, formats, card, r
             "chunk_frames": report.chunk_frames,
         }
         store = ChunkStore(out_dir, source.name, plan)
-        if restart:
+        if overwrite:
             store.remove()
             store = ChunkStore(out_dir, source.name, plan)
         chunks = plan_chunks(source.path, source.name, source.frame_count, report.chunk_frames)
@@ -262,7 +269,7 @@ def _run(ray, actors, spec, sources: list[SolveInput], out_dir, formats, card, r
     probes: dict = {}
     for name, count in list(remaining.items()):
         if count == 0:
-            _assemble(*stores[name], out_dir, formats, card, report)
+            _assemble(*stores[name], owned[name], out_dir, formats, card, report)
     try:
         while pending or in_flight:
             for index, actor in enumerate(actors):
@@ -317,7 +324,7 @@ def _run(ray, actors, spec, sources: list[SolveInput], out_dir, formats, card, r
                 bar.update(chunk.frames)
                 remaining[chunk.name] -= 1
                 if remaining[chunk.name] == 0:
-                    _assemble(*stores[chunk.name], out_dir, formats, card, report)
+                    _assemble(*stores[chunk.name], owned[chunk.name], out_dir, formats, card, report)
             alive = state.count("alive")
             bar.set_postfix_str(f"workers {alive}/{len(actors)}, chunks retried {report.chunks_retried}")
     except BaseException:
@@ -329,21 +336,30 @@ def _run(ray, actors, spec, sources: list[SolveInput], out_dir, formats, card, r
     report.run_s = time.perf_counter() - run_started
 
 
-def _assemble(store: ChunkStore, chunks: list[Chunk], source: SolveInput, out_dir: Path, formats, card, report):
-    """The chunk files in frame order into `<name>.pc2`, then batch mode's other formats from it."""
+def _assemble(store: ChunkStore, chunks, source: SolveInput, owned: OwnedCache, out_dir: Path, formats, card, report):
+    """The chunk files in frame order into `<name>.pc2`, then batch mode's other formats from it. A `.partial`
+    that batch mode or an earlier assembly left at a verified checkpoint is kept: its frames are these
+    frames' bytes, so only the rest is appended."""
     started = time.perf_counter()
     pc2_path = out_dir / f"{source.name}.pc2"
-    writer = PC2Writer(pc2_path, card.vertex_count)
+    start = owned.start_frame()
+    writer = PC2Writer(pc2_path, card.vertex_count, resume=True)
     try:
+        if writer.sample_count != start:
+            raise FarmError(f"{writer.partial}: {writer.sample_count} frames, its checkpoint says {start}")
         expected = 0
         for chunk in chunks:
             if chunk.start != expected:
                 raise FarmError(f"{store.dir}: chunk {chunk.file_name} starts at {chunk.start}, expected {expected}")
+            expected = chunk.stop
+            if chunk.stop <= start:
+                continue
             vertices = store.read(chunk)
             if vertices.shape != (chunk.frames, card.vertex_count, 3):
                 raise FarmError(f"{store.path(chunk)}: shape {vertices.shape}, expected {chunk.frames} frames")
+            vertices = vertices[max(0, start - chunk.start) :]
             writer.append(vertices)
-            expected = chunk.stop
+            owned.appended(vertices)
         if writer.sample_count != source.frame_count:
             raise FarmError(
                 f"{source.path}: {source.frame_count} input frames but {writer.sample_count} solved; "
@@ -353,9 +369,9 @@ def _assemble(store: ChunkStore, chunks: list[Chunk], source: SolveInput, out_di
         writer.close()
     except BaseException:
         writer.abandon()
-        writer.partial.unlink(missing_ok=True)
         raise
     finish_outputs(card, pc2_path, source, formats)
+    owned.complete(source.frame_count)
     store.remove()
     outputs = output_paths(out_dir, source.name, formats)
     report.frames_out += written

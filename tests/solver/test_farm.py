@@ -60,7 +60,10 @@ def write_take(take_dir: Path, card, count: int, seed: int) -> Path:
 
 
 def tree_bytes(root: Path) -> dict[str, bytes]:
-    return {str(p.relative_to(root)): p.read_bytes() for p in sorted(root.rglob("*")) if p.is_file()}
+    """Every output file's bytes; the ownership ledger is left out (it records when and by which process)."""
+    files = [p for p in sorted(root.rglob("*")) if p.is_file() and not p.name.startswith(".facecap")]
+    assert (root / ".facecap-output.json").is_file()
+    return {str(p.relative_to(root)): p.read_bytes() for p in files}
 
 
 def assert_same_bytes(farm_dir: Path, batch_dir: Path):
