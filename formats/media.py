@@ -211,7 +211,7 @@ class OpenCVVideo(FrameSource):
         """Frame `index` by decoding every frame before it: slow, but counts frames instead of trusting stamps."""
         self.seek_fallbacks += 1
         self._cap.release()
-        self._cap = cv2.VideoCapture(str(self.path), cv2.CAP_FFMPEG)
+        self._cap = video_capture(self.path, cv2.CAP_FFMPEG)
         for skipped in range(index):
             if not self._cap.grab():
                 raise _truncated(self, skipped)

@@ -17,10 +17,12 @@ from solver_node.farm.chunks import Chunk, chunk_dir
 from solver_node.farm.driver import farm_inputs
 from solver_node.farm.worker import ChunkSolver, FarmError, WorkerSpec
 from solver_node.model import SessionTuning, SolverModel
-from tests.solver.helpers import face_like_frames, make_frame, wait_until
+from tests.solver.helpers import face_like_frames, make_frame
 from tests.solver.ray_cluster import LocalCluster
 from tests.solver.test_batch import write_png_sequence, write_video
+from tests.waiting import wait_until
 
+pytestmark = pytest.mark.slow  # a Ray cluster per module: still part of `make test`
 REPO = Path(__file__).resolve().parents[2]
 BATCH = 4
 FORMATS = ["pc2", "npy", "obj", "usd"]
@@ -144,9 +146,9 @@ def test_a_worker_killed_mid_job_is_replaced_and_the_output_is_complete(cluster,
     out = tmp_path / "farm"
     driver = Driver(farm_command(model_path, [video], out, cluster.address, 16), cluster.env())
     try:
-        assert wait_until(lambda: len(chunk_files(out, "long")) >= 2, timeout_s=120), driver.text[-3000:]
-        busy = {}
-        assert wait_until(lambda: busy.update(cluster.processes("ray::ChunkSolver.solve")) or busy, timeout_s=30)
+        wait_until(lambda: len(chunk_files(out, "long")) >= 2 or driver.process.poll() is not None, 120, "2 chunks")
+        assert driver.process.poll() is None, driver.text[-3000:]
+        busy = wait_until(lambda: cluster.processes("ray::ChunkSolver.solve"), 30, "a worker inside a chunk")
         victim = next(iter(busy))
         os.kill(victim, signal.SIGKILL)
         assert driver.wait(180) == 0, driver.text[-3000:]
@@ -169,14 +171,15 @@ def test_a_killed_driver_is_rerun_and_solves_only_the_missing_chunks(cluster, ti
     command = farm_command(model_path, [video], out, cluster.address, 16)
     first = Driver(command, cluster.env())
     try:
-        assert wait_until(lambda: len(chunk_files(out, "night")) >= 3, timeout_s=120), first.text[-3000:]
+        wait_until(lambda: len(chunk_files(out, "night")) >= 3 or first.process.poll() is not None, 120, "3 chunks")
+        assert first.process.poll() is None, first.text[-3000:]
         first.process.send_signal(signal.SIGKILL)
         first.wait(30)
     finally:
         if first.process.poll() is None:
             first.process.kill()
     # the killed job's actors go with it; once they are gone the chunk folder no longer changes
-    assert wait_until(lambda: not cluster.processes("ray::ChunkSolver"), timeout_s=60)
+    wait_until(lambda: not cluster.processes("ray::ChunkSolver"), 60, "the killed job's workers to exit")
     finished = chunk_files(out, "night")
     assert 3 <= len(finished) < 25 and not (out / "night.pc2").exists() and not (out / "night.npy").exists()
     second = Driver(command, cluster.env())
