@@ -29,13 +29,16 @@ from formats.mesh import Mesh, write_obj_sequence
 from formats.pointcache import NpyStreamWriter, PC2Writer, PointCacheError, read_pc2, read_pc2_header
 from formats.preprocess import preprocess
 from formats.take import MANIFEST, TakeError, TakeReader
-from formats.usd import require_usd, write_usd
+from formats.usd import BlendShapes, require_usd, write_usd
+from formats.weights_csv import needs_rig_csv, write_livelink_csv, write_rig_csv
+from solver_node.filtering import FilterSettings
 from solver_node.model import SolverModel
 from solver_node.owned_cache import PRODUCER, OwnedCache
+from solver_node.rig import RigOutput, parse_vertex_filter, parse_weight_filter, timecodes, vertex_filter
 
 log = logging.getLogger("solver_node.batch")
 
-FORMATS = ("pc2", "npy", "obj", "usd")
+FORMATS = ("pc2", "npy", "obj", "usd", "weights-csv")
 FLUSH_INTERVAL_S = 2.0  # how much solved work a kill can cost at most
 CHECKPOINT_FRAMES = 256  # ... and at most this many frames: a resume starts from the last checkpoint
 PREFETCH_BATCHES = 3
@@ -98,6 +101,7 @@ class SolveInput:
                 )
             self.frame_count = self._take.frame_count
             self.fps = self._take.fps
+            self.start_timecode = self._take.read(0).header.timecode if self.frame_count else None
             self.crop = tuple(crop) if crop else tuple(self._take.crop)
         else:
             try:
@@ -106,6 +110,7 @@ class SolveInput:
                 raise BatchError(str(error)) from None
             self.frame_count = self._source.frame_count
             self.fps = self._source.fps
+            self.start_timecode = None
             self.crop = tuple(crop) if crop else tuple(card.crop)
             size = tuple(self._source.size)
             if crop is None and size != tuple(card.source_size):
@@ -185,6 +190,17 @@ def _producer(source: SolveInput, start: int, batch_size: int, out: queue.Queue,
 # --- solving --------------------------------------------------------------------------------------
 
 
+def rig_filters(card, model_path, formats, rig: bool, rig_filter: str, vertex_filter: str):
+    """(RigOutput or None, vertex FilterSettings or None) for the --rig / --rig-filter / --vertex-filter options."""
+    rig_output = RigOutput.from_card(card, parse_weight_filter(rig_filter)) if rig else None
+    if "weights-csv" in formats and rig_output is None:
+        raise BatchError(
+            f"{model_path}: --formats weights-csv needs the model's rig, but "
+            + ("--no-rig was given" if not rig else "this model has none (export it from an actor_dir with rig/)")
+        )
+    return rig_output, parse_vertex_filter(vertex_filter)
+
+
 def open_inputs(inputs: list[Path], card, crop, formats) -> list[SolveInput]:
     """Every input opened and checked before any is solved: a night's batch must not fail at its first write."""
     sources = [SolveInput(Path(p), card, crop) for p in inputs]
@@ -211,13 +227,19 @@ def solve_inputs(
     overwrite: bool = False,
     crop=None,
     progress: bool = True,
+    rig: bool = True,
+    rig_filter: str = "default",
+    vertex_filter: str = "off",
 ) -> list[BatchResult]:
     out_dir = Path(out_dir)
+    filters = rig_filters(model.card, model.path, formats, rig, rig_filter, vertex_filter)
     with OutputLock(out_dir, PRODUCER):  # one writer per folder: a second run is refused naming this one
-        return _solve_locked(model, inputs, out_dir, batch_size, formats, overwrite, crop, progress)
+        return _solve_locked(model, inputs, out_dir, batch_size, formats, overwrite, crop, progress, filters)
 
 
-def _solve_locked(model, inputs, out_dir: Path, batch_size, formats, overwrite: bool, crop, progress) -> list:
+def _solve_locked(
+    model, inputs, out_dir: Path, batch_size, formats, overwrite: bool, crop, progress, filters=(None, None)
+) -> list:
     sources = open_inputs(inputs, model.card, crop, formats)
     if batch_size <= 0:
         gpu = model.provider != "CPUExecutionProvider"
@@ -227,17 +249,25 @@ def _solve_locked(model, inputs, out_dir: Path, batch_size, formats, overwrite: 
     results = []
     for source in sources:
         try:
-            results.append(_solve_one(model, source, out_dir, batch_size, list(formats), overwrite, progress))
+            results.append(_solve_one(model, source, out_dir, batch_size, list(formats), overwrite, progress, *filters))
         finally:
             source.close()
     return results
 
 
 def _solve_one(
-    model, source: SolveInput, out_dir: Path, batch_size: int, formats: list[str], overwrite: bool, progress: bool
+    model,
+    source: SolveInput,
+    out_dir: Path,
+    batch_size: int,
+    formats: list[str],
+    overwrite: bool,
+    progress: bool,
+    rig_output: RigOutput | None = None,
+    vertex_settings: FilterSettings | None = None,
 ) -> BatchResult:
     pc2_path = out_dir / f"{source.name}.pc2"
-    outputs = output_paths(out_dir, source.name, formats)
+    outputs = output_paths(out_dir, source.name, formats, rig_output)
     result = BatchResult(source.path, source.frame_count, outputs)
     owned = OwnedCache(out_dir, source.name, model, source.path, source.crop, outputs, overwrite)
     if owned.already_solved():
@@ -283,6 +313,7 @@ def _solve_one(
     )
     done = start
     last_flush, last_checkpoint = time.monotonic(), start
+    smooth = vertex_smoother(model.card, vertex_settings, source.fps)
     try:
         while True:
             item = batches.get()
@@ -294,6 +325,8 @@ def _solve_one(
             if first != done:
                 raise BatchError(f"{source.path}: internal order error, expected frame {done}, got {first}")
             vertices, _ = model.solve(images)
+            if smooth is not None:  # a resumed run starts the filter afresh at its first frame
+                vertices = smooth(vertices, first)
             writer.append(vertices)
             owned.appended(vertices)
             done += len(images)
@@ -319,34 +352,63 @@ def _solve_one(
     finally:
         bar.close()
         producer.join(timeout=5)
-    finish_outputs(model.card, pc2_path, source, formats)
+    finish_outputs(model.card, pc2_path, source, formats, rig_output)
     owned.complete(source.frame_count)
     log.info("%s: %d frames -> %s", source.path, source.frame_count, ", ".join(map(str, outputs)))
     return result
 
 
-def finish_outputs(card, pc2_path: Path, source: SolveInput, formats: list[str]) -> None:
+def vertex_smoother(card, settings: FilterSettings | None, fps: float):
+    """smooth(vertices (N, V, 3), first_frame) -> filtered vertices, frame after frame in order (the filter has
+    state: batch runs it as it solves, the farm as it assembles its chunks); None when filtering is off."""
+    if settings is None:
+        return None
+    step = vertex_filter(card, settings)
+    return lambda vertices, first: np.stack([step(v, (first + i) / fps) for i, v in enumerate(vertices)])
+
+
+def finish_outputs(card, pc2_path: Path, source: SolveInput, formats: list[str], rig_output=None) -> None:
     """From a closed PC2 of every frame: check it holds one sample per input frame, write the other formats
     beside it, and drop the PC2 where it was only the journal."""
     written = read_pc2_header(pc2_path)["sample_count"]
     if written != source.frame_count:
         raise BatchError(f"{pc2_path}: {written} samples after closing, expected {source.frame_count}")
-    write_derived(card, pc2_path, pc2_path.parent, source.name, formats, source.fps)
+    write_derived(card, pc2_path, pc2_path.parent, source.name, formats, source.fps, rig_output, source.start_timecode)
     if "pc2" not in formats:
         pc2_path.unlink()
 
 
-def output_paths(out_dir: Path, name: str, formats: list[str]) -> list[Path]:
+def output_paths(out_dir: Path, name: str, formats: list[str], rig_output: RigOutput | None = None) -> list[Path]:
     paths = {
-        "pc2": out_dir / f"{name}.pc2",
-        "npy": out_dir / f"{name}.npy",
-        "obj": out_dir / f"{name}_obj",
-        "usd": out_dir / f"{name}.usdc",
+        "pc2": [out_dir / f"{name}.pc2"],
+        "npy": [out_dir / f"{name}.npy"],
+        "obj": [out_dir / f"{name}_obj"],
+        "usd": [out_dir / f"{name}.usdc"],
+        "weights-csv": [out_dir / f"{name}_weights.csv"],
     }
-    return [paths[f] for f in formats]
+    if rig_output is not None and needs_rig_csv(rig_output.rig):
+        paths["weights-csv"].append(out_dir / f"{name}_rig.csv")
+    return [p for f in formats for p in paths[f]]
 
 
-def write_derived(card, pc2_path: Path, out_dir: Path, name: str, formats: list[str], fps: float) -> None:
+def _rig_weights(rig_output: RigOutput, vertices, fps: float) -> np.ndarray:
+    """(T, N) weights of the finished cache, solved a chunk at a time, filtered as online would."""
+    chunks = [
+        rig_output.solve.solve_many(vertices[i : i + NPY_COPY_FRAMES]) for i in range(0, len(vertices), NPY_COPY_FRAMES)
+    ]
+    return rig_output.filter_many(np.concatenate(chunks), np.arange(len(vertices)) / fps)
+
+
+def write_derived(
+    card,
+    pc2_path: Path,
+    out_dir: Path,
+    name: str,
+    formats: list[str],
+    fps: float,
+    rig_output: RigOutput | None = None,
+    start_timecode=None,
+) -> None:
     """The .npy, OBJ sequence and USD, from the finished PC2 (memory-mapped, chunked: never the whole shot
     in RAM, except inside USD's own writer, whose size require_usd bounded)."""
     vertices = read_pc2(pc2_path)
@@ -362,13 +424,23 @@ def write_derived(card, pc2_path: Path, out_dir: Path, name: str, formats: list[
     mesh = Mesh(card.rest, card.triangles.astype(np.int32), card.mask.astype(bool), dict(card.regions))
     if "obj" in formats:
         write_obj_sequence(out_dir / f"{name}_obj", vertices, mesh, overwrite=True)
+    weights = None
+    if rig_output is not None and ("weights-csv" in formats or "usd" in formats):
+        weights = _rig_weights(rig_output, vertices, fps)
+    if "weights-csv" in formats:
+        codes = timecodes(len(weights), fps, start_timecode)
+        write_livelink_csv(out_dir / f"{name}_weights.csv", rig_output.rig, weights, codes)
+        if needs_rig_csv(rig_output.rig):
+            write_rig_csv(out_dir / f"{name}_rig.csv", rig_output.rig, weights, codes)
     if "usd" in formats:
+        shapes = None if weights is None else BlendShapes(rig_output.rig.names, card.rig_deltas, weights)
         write_usd(
             out_dir / f"{name}.usdc",
             vertices,
             mesh,
             fps,
             metadata={"model_id": card.model_id, "topology_hash": card.topology_hash, "actor": card.actor},
+            blend_shapes=shapes,
         )
 
 

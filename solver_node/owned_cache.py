@@ -47,6 +47,9 @@ def output_frame_count(path: Path) -> int:
         return len(read_npy(path))
     if path.suffix == ".usdc":
         return usd_sample_count(path)
+    if path.suffix == ".csv":  # a weights CSV: a header row, then one row per frame
+        with open(path) as fh:
+            return sum(1 for _ in fh) - 1
     return len(obj_sequence_paths(path))
 
 

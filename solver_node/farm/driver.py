@@ -32,6 +32,8 @@ from solver_node.batch import (
     finish_outputs,
     open_inputs,
     output_paths,
+    rig_filters,
+    vertex_smoother,
 )
 from solver_node.farm.chunks import DEFAULT_CHUNK_FRAMES, Chunk, ChunkStore, chunk_frames_for, plan_chunks
 from solver_node.farm.worker import ChunkSolver, FarmError, WorkerSpec
@@ -89,6 +91,9 @@ def farm_inputs(
     workers: int = 0,
     cpus_per_worker: float = 1.0,
     progress: bool = True,
+    rig: bool = True,
+    rig_filter: str = "default",
+    vertex_filter: str = "off",
 ) -> FarmReport:
     """Solve `inputs` on the Ray cluster at `address`; the same outputs as solver_node.batch.solve_inputs."""
     import ray
@@ -98,6 +103,7 @@ def farm_inputs(
     card = read_card(model_path)
     check_card(card, model_path, expect_topology, None)
     formats = list(formats)
+    rig_output, vertex_settings = rig_filters(card, model_path, formats, rig, rig_filter, vertex_filter)
     with OutputLock(out_dir, "solver-node farm"):  # one writer per folder, as for batch
         sources = open_inputs([Path(p).resolve() for p in inputs], card, crop, formats)
         report = FarmReport()
@@ -112,7 +118,7 @@ def farm_inputs(
             run_model = RunModel(card, Path(int8 or model_path))
             owned, todo = {}, []
             for source in sources:
-                outputs = output_paths(out_dir, source.name, formats)
+                outputs = output_paths(out_dir, source.name, formats, rig_output)
                 cache = OwnedCache(out_dir, source.name, run_model, source.path, source.crop, outputs, overwrite)
                 if cache.already_solved():
                     log.info("%s: already solved (%d frames); skipping", source.path, source.frame_count)
@@ -133,10 +139,21 @@ def farm_inputs(
             _gather(ray, [a.warm_up.remote(batch_size) for a in actors], "warming up")
             report.batch_size = batch_size
             report.chunk_frames = chunk_frames_for(chunk_frames, batch_size)
-            _run(ray, actors, spec, todo, owned, out_dir, formats, card, overwrite, report, progress)
+            finish = Finish(card, formats, rig_output, vertex_settings)
+            _run(ray, actors, spec, todo, owned, out_dir, finish, overwrite, report, progress)
         finally:
             ray.shutdown()
         return report
+
+
+@dataclass
+class Finish:
+    """How assembly turns chunks into caches: batch mode's vertex filter, rig output and formats."""
+
+    card: object
+    formats: list
+    rig_output: object
+    vertex_settings: object
 
 
 @dataclass
@@ -216,10 +233,11 @@ def _reason(error) -> str:
     return next((line for line in reversed(text) if line.strip()), type(error).__name__)
 
 
-def _run(ray, actors, spec, sources: list[SolveInput], owned, out_dir, formats, card, overwrite, report, progress):
+def _run(ray, actors, spec, sources: list[SolveInput], owned, out_dir, finish: Finish, overwrite, report, progress):
     from ray.exceptions import ActorDiedError, ActorUnavailableError, RayActorError, RayTaskError, WorkerCrashedError
 
     lost = (ActorDiedError, ActorUnavailableError, RayActorError, WorkerCrashedError)
+    card = finish.card
     vertex_count = card.vertex_count
     stores, remaining, pending = {}, {}, deque()
     total = 0
@@ -269,7 +287,7 @@ def _run(ray, actors, spec, sources: list[SolveInput], owned, out_dir, formats, 
     probes: dict = {}
     for name, count in list(remaining.items()):
         if count == 0:
-            _assemble(*stores[name], owned[name], out_dir, formats, card, report)
+            _assemble(*stores[name], owned[name], out_dir, finish, report)
     try:
         while pending or in_flight:
             for index, actor in enumerate(actors):
@@ -324,7 +342,7 @@ def _run(ray, actors, spec, sources: list[SolveInput], owned, out_dir, formats, 
                 bar.update(chunk.frames)
                 remaining[chunk.name] -= 1
                 if remaining[chunk.name] == 0:
-                    _assemble(*stores[chunk.name], owned[chunk.name], out_dir, formats, card, report)
+                    _assemble(*stores[chunk.name], owned[chunk.name], out_dir, finish, report)
             alive = state.count("alive")
             bar.set_postfix_str(f"workers {alive}/{len(actors)}, chunks retried {report.chunks_retried}")
     except BaseException:
@@ -336,12 +354,14 @@ def _run(ray, actors, spec, sources: list[SolveInput], owned, out_dir, formats, 
     report.run_s = time.perf_counter() - run_started
 
 
-def _assemble(store: ChunkStore, chunks, source: SolveInput, owned: OwnedCache, out_dir: Path, formats, card, report):
+def _assemble(store: ChunkStore, chunks, source: SolveInput, owned: OwnedCache, out_dir: Path, finish: Finish, report):
     """The chunk files in frame order into `<name>.pc2`, then batch mode's other formats from it. A `.partial`
     that batch mode or an earlier assembly left at a verified checkpoint is kept: its frames are these
     frames' bytes, so only the rest is appended."""
     started = time.perf_counter()
+    card = finish.card
     pc2_path = out_dir / f"{source.name}.pc2"
+    smooth = vertex_smoother(card, finish.vertex_settings, source.fps)  # in frame order, as batch runs it
     start = owned.start_frame()
     writer = PC2Writer(pc2_path, card.vertex_count, resume=True)
     try:
@@ -357,7 +377,10 @@ def _assemble(store: ChunkStore, chunks, source: SolveInput, owned: OwnedCache, 
             vertices = store.read(chunk)
             if vertices.shape != (chunk.frames, card.vertex_count, 3):
                 raise FarmError(f"{store.path(chunk)}: shape {vertices.shape}, expected {chunk.frames} frames")
-            vertices = vertices[max(0, start - chunk.start) :]
+            skip = max(0, start - chunk.start)
+            vertices = vertices[skip:]
+            if smooth is not None:
+                vertices = smooth(vertices, chunk.start + skip)
             writer.append(vertices)
             owned.appended(vertices)
         if writer.sample_count != source.frame_count:
@@ -370,10 +393,10 @@ def _assemble(store: ChunkStore, chunks, source: SolveInput, owned: OwnedCache, 
     except BaseException:
         writer.abandon()
         raise
-    finish_outputs(card, pc2_path, source, formats)
+    finish_outputs(card, pc2_path, source, finish.formats, finish.rig_output)
     owned.complete(source.frame_count)
     store.remove()
-    outputs = output_paths(out_dir, source.name, formats)
+    outputs = output_paths(out_dir, source.name, finish.formats, finish.rig_output)
     report.frames_out += written
     report.results.append(BatchResult(source.path, source.frame_count, outputs))
     report.assemble_s += time.perf_counter() - started
