@@ -361,9 +361,9 @@ def _solve_one(
 def vertex_smoother(card, settings: FilterSettings | None, fps: float):
     """smooth(vertices (N, V, 3), first_frame) -> filtered vertices, frame after frame in order (the filter has
     state: batch runs it as it solves, the farm as it assembles its chunks); None when filtering is off."""
-    if settings is None:
+    step = vertex_filter(card, settings) if settings is not None else None
+    if step is None:
         return None
-    step = vertex_filter(card, settings)
     return lambda vertices, first: np.stack([step(v, (first + i) / fps) for i, v in enumerate(vertices)])
 
 

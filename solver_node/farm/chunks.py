@@ -17,7 +17,7 @@ from pathlib import Path
 
 import numpy as np
 
-from common.atomic import atomic_write
+from common.atomic import PARTIAL_SUFFIX, atomic_write
 from formats.pointcache import PointCacheError, read_npy, write_npy
 
 log = logging.getLogger("solver_node.farm")
@@ -85,6 +85,12 @@ class ChunkStore:
             self.dir.mkdir(parents=True)
             with atomic_write(existing, "w") as fh:
                 json.dump(plan, fh, indent=1, sort_keys=True)
+        self.remove_partials()
+
+    def remove_partials(self) -> None:
+        """Chunk files a killed worker was writing (never under a final name, but no use to anyone)."""
+        for leftover in self.dir.glob(f"*{PARTIAL_SUFFIX}"):
+            leftover.unlink(missing_ok=True)
 
     def path(self, chunk: Chunk) -> Path:
         return self.dir / chunk.file_name

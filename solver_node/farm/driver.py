@@ -45,6 +45,7 @@ log = logging.getLogger("solver_node.farm")
 ADDRESS_HELP = "auto (the cluster this machine belongs to), ray://HOST:PORT (Ray Client), or local"
 IN_FLIGHT_PER_WORKER = 2  # one chunk solving, one queued behind it: no worker waits for the driver
 MAX_CHUNK_RETRIES = 3
+STOP_WAIT_S = 10.0  # how long a failing job waits for the chunks still being solved
 WAIT_S = 0.5  # how often the progress bar is refreshed while no chunk finishes
 
 
@@ -348,6 +349,11 @@ def _run(ray, actors, spec, sources: list[SolveInput], owned, out_dir, finish: F
     except BaseException:
         for future in in_flight:
             ray.cancel(future, force=False)
+        # Let chunks being written finish (or fail) before Ray stops their workers, so no half-written
+        # chunk file is left behind by this driver's own exit.
+        ray.wait(list(in_flight), num_returns=len(in_flight), timeout=STOP_WAIT_S)
+        for store, _, _ in stores.values():
+            store.remove_partials()
         raise
     finally:
         bar.close()

@@ -18,23 +18,18 @@ from solver_node.farm.driver import farm_inputs
 from solver_node.farm.worker import ChunkSolver, FarmError, WorkerSpec
 from solver_node.model import SessionTuning, SolverModel
 from tests.solver.helpers import face_like_frames, make_frame
-from tests.solver.ray_cluster import LocalCluster
 from tests.solver.test_batch import write_png_sequence, write_video
 from tests.waiting import wait_until
 
-pytestmark = pytest.mark.slow  # a Ray cluster per module: still part of `make test`
+pytestmark = pytest.mark.slow  # a Ray cluster for the session: still part of `make test`
 REPO = Path(__file__).resolve().parents[2]
 BATCH = 4
 FORMATS = ["pc2", "npy", "obj", "usd"]
 
 
 @pytest.fixture(scope="module")
-def cluster():
-    local = LocalCluster()
-    try:
-        yield local
-    finally:
-        local.shutdown()
+def cluster(ray_cluster):
+    return ray_cluster
 
 
 @pytest.fixture(scope="module")
@@ -204,7 +199,8 @@ def test_an_unreadable_frame_stops_the_job_naming_it_and_writes_no_output(cluste
     # no cache and no partial one: only the chunk folder, holding the plan and the chunks that finished whole
     assert [p.name for p in out.iterdir()] == ["damaged.chunks"]
     kept = sorted(p.name for p in (out / "damaged.chunks").iterdir())
-    assert kept[-1] == "plan.json" and set(kept[:-1]) <= {"000000000-000000012.npy", "000000012-000000024.npy"}
+    assert kept[-1] == "plan.json" and "000000024-000000036.npy" not in kept
+    assert set(kept[:-1]) <= {"000000000-000000012.npy", "000000012-000000024.npy", "000000036-000000040.npy"}
 
 
 def test_a_worker_that_cannot_see_a_path_names_itself_and_the_path(cluster, tiny_model, tmp_path):
