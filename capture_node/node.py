@@ -67,6 +67,7 @@ class CaptureConfig:
     segment_frames: int = 900
     backoff_s: tuple[float, float] = (0.25, 8.0)
     max_source_failures: int | None = None
+    source_wait_s: float | None = 30.0  # a recording still missing after this long is given up (cameras: never)
     curve: object = None  # protocol.curve.CurveServer: encrypt and authenticate every bound socket
     takes: object = None  # capture_node.takes.DayTakes: record takes on command instead of one --take
     subject: str | None = None  # the actor this head-cam serves (hdr.subj of every frame)
@@ -139,7 +140,11 @@ class CaptureNode:
             )
         )
         source = ReconnectingSource(
-            built, on_event=self._source_event, backoff_s=cfg.backoff_s, max_failures=cfg.max_source_failures
+            built,
+            on_event=self._source_event,
+            backoff_s=cfg.backoff_s,
+            max_failures=cfg.max_source_failures,
+            missing_timeout_s=cfg.source_wait_s,
         )
         t_start = time.monotonic()
         failure: Exception | None = None
@@ -163,6 +168,8 @@ class CaptureNode:
             if self.endpoints:  # at start, so an operator wiring up a solver or viewer sees where to connect
                 self.on_event("sockets: " + ", ".join(f"{name} {ep}" for name, ep in self.endpoints.items()))
             self._wait_for_source(source, live, preview)
+            if source.gave_up:
+                raise CaptureError(f"source {built.spec} never delivered a frame: {source.gave_up}", counts)
             if source.ended or self.stop_event.is_set():
                 raise CaptureError(f"source {built.spec} never delivered a frame", counts)
             source_size = tuple(source.size)
@@ -181,6 +188,10 @@ class CaptureNode:
                 frame = source.read(timeout_s=min(0.25, cfg.heartbeat_s))
                 counts.source_failures, counts.reconnects = source.failures, source.reconnects
                 if frame is None:
+                    if source.gave_up:
+                        raise CaptureError(
+                            f"source {built.spec} stopped after {counts.captured} frames: {source.gave_up}", counts
+                        )
                     if source.ended:
                         break
                     if time.monotonic_ns() - last_data_ns >= cfg.heartbeat_s * 1e9:

@@ -269,7 +269,16 @@ def _solve_one(
     pc2_path = out_dir / f"{source.name}.pc2"
     outputs = output_paths(out_dir, source.name, formats, rig_output)
     result = BatchResult(source.path, source.frame_count, outputs)
-    owned = OwnedCache(out_dir, source.name, model, source.path, source.crop, outputs, overwrite)
+    owned = OwnedCache(
+        out_dir,
+        source.name,
+        model,
+        source.path,
+        source.crop,
+        outputs,
+        overwrite,
+        result_options(rig_output, vertex_settings),
+    )
     if owned.already_solved():
         log.info(
             "%s: already solved (%d frames in %s); skipping",
@@ -376,6 +385,16 @@ def finish_outputs(card, pc2_path: Path, source: SolveInput, formats: list[str],
     write_derived(card, pc2_path, pc2_path.parent, source.name, formats, source.fps, rig_output, source.start_timecode)
     if "pc2" not in formats:
         pc2_path.unlink()
+
+
+def result_options(rig_output: RigOutput | None, vertex_settings: FilterSettings | None) -> dict:
+    """The options besides model, footage and crop that change what a cache holds (compared on a rerun)."""
+    options = {}
+    if vertex_settings is not None and vertex_settings.enabled:
+        options["vertex_filter"] = repr(vertex_settings.groups)
+    if rig_output is not None and rig_output.weight_filter.enabled:
+        options["rig_filter"] = repr(rig_output.weight_filter.groups)
+    return options
 
 
 def output_paths(out_dir: Path, name: str, formats: list[str], rig_output: RigOutput | None = None) -> list[Path]:

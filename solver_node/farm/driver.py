@@ -32,6 +32,7 @@ from solver_node.batch import (
     finish_outputs,
     open_inputs,
     output_paths,
+    result_options,
     rig_filters,
     vertex_smoother,
 )
@@ -120,7 +121,10 @@ def farm_inputs(
             owned, todo = {}, []
             for source in sources:
                 outputs = output_paths(out_dir, source.name, formats, rig_output)
-                cache = OwnedCache(out_dir, source.name, run_model, source.path, source.crop, outputs, overwrite)
+                options = result_options(rig_output, vertex_settings)
+                cache = OwnedCache(
+                    out_dir, source.name, run_model, source.path, source.crop, outputs, overwrite, options
+                )
                 if cache.already_solved():
                     log.info("%s: already solved (%d frames); skipping", source.path, source.frame_count)
                     report.results.append(BatchResult(source.path, source.frame_count, outputs, skipped=True))

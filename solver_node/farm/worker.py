@@ -69,7 +69,8 @@ class ChunkSolver:
             int8_path=spec.int8_path,
             tuning=SessionTuning(intra_op_threads=threads, spin=spec.spin),
         )
-        asked = resolve_providers(spec.provider)[0]
+        # onnxruntime's providers are checked by name; OpenVINO has no silent fallback to check for.
+        asked = resolve_providers(spec.provider)[0] if spec.provider in PROVIDER_NAMES else self.model.provider
         if self.model.provider != asked:
             raise FarmError(
                 f"{where()}: asked onnxruntime for {asked} but the session runs on {self.model.provider}; "
