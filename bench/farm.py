@@ -82,7 +82,17 @@ def chunk_costs(report, seek_s: float) -> dict:
     stats = report.chunk_stats
     n = len(stats)
     mean = {key: sum(s[key] for s in stats) / n for key in ("open_s", "decode_s", "solve_s", "write_s", "total_s")}
-    idle = max(0.0, len(report.workers) * report.run_s - sum(s["total_s"] for s in stats)) / n
+    # Idle between one chunk's end and the next one's start on the same worker: scheduling, Ray's calls and the
+    # driver's assembly. The tail (workers done while the last chunk still runs) is the footage's length not
+    # dividing evenly among the workers, reported apart.
+    by_worker: dict[str, list] = {}
+    for s in stats:
+        by_worker.setdefault(s["where"], []).append((s["began_at"], s["ended_at"]))
+    gaps = []
+    for spans in by_worker.values():
+        spans.sort()
+        gaps += [later[0] - earlier[1] for earlier, later in zip(spans, spans[1:], strict=False)]
+    idle = sum(max(0.0, g) for g in gaps) / n
     frames = sum(s["frames"] for s in stats) / n
     fixed = mean["open_s"] + seek_s + mean["write_s"] + idle
     return {
@@ -99,7 +109,9 @@ def chunk_costs(report, seek_s: float) -> dict:
 
 def main(argv: list[str]) -> int:
     parser = argparse.ArgumentParser(prog="python -m bench farm", description=__doc__.splitlines()[0])
-    parser.add_argument("--frames", type=int, default=1536, help="frames of 640x480 footage")
+    parser.add_argument(
+        "--frames", type=int, default=2048, help="frames of 640x480 footage (2048: whole rounds of every chunk size)"
+    )
     parser.add_argument("--batch", type=int, default=8, help="frames per onnxruntime run (batch and farm)")
     parser.add_argument("--chunk-sizes", default=f"64,256,{DEFAULT_CHUNK_FRAMES}", help="chunk sizes to cost")
     args = parser.parse_args(argv)
@@ -146,7 +158,10 @@ def main(argv: list[str]) -> int:
             f"farm output bytes identical to batch: {same}"
         )
 
-        log("\ncost per chunk, 2 workers (ms; seek = first frame of a chunk beyond a frame in sequence)")
+        log(
+            "\ncost per chunk, 2 workers (ms; seek = first frame of a chunk beyond a frame in sequence; "
+            "idle = a worker's wait between two of its chunks)"
+        )
         log(
             f"{'chunk':>6}{'chunks':>7}{'open':>7}{'seek':>7}{'decode':>8}{'solve':>8}{'write':>7}{'idle':>7}"
             f"{'fixed':>7}{'of chunk':>10}"

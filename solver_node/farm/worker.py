@@ -105,6 +105,7 @@ class ChunkSolver:
             raise FarmError(f"{where()}: {error}") from None
 
     def _solve(self, chunk: Chunk, out_file: str, batch_size: int) -> dict:
+        began_at = time.time()  # wall clock, comparable across the workers of one machine (the bench's gaps)
         started = time.perf_counter()
         require_visible(chunk.path, "the input")
         require_visible(str(Path(out_file).parent), "the chunk folder")
@@ -144,6 +145,8 @@ class ChunkSolver:
             "solve_s": solve_s,
             "write_s": done - t2,
             "total_s": done - started,
+            "began_at": began_at,
+            "ended_at": time.time(),
         }
 
 
