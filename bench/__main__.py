@@ -4,7 +4,7 @@ with its own options: `python -m bench soak --minutes 10` (see `python -m bench 
 import importlib
 import sys
 
-BENCHES = ("protocol", "solver", "soak", "confidence")
+BENCHES = ("protocol", "solver", "soak", "confidence", "training")
 
 
 def main(argv: list[str]) -> int:

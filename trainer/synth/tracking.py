@@ -47,7 +47,9 @@ def tracking_noise(rng, frames: int, fps: float, rest: np.ndarray, animated: np.
     patch = np.exp(-0.5 * d2 / PATCH_RADIUS_CM**2).astype(np.float32)  # (P, A)
     patch /= np.sqrt(np.mean(np.sum(patch**2, axis=0)))  # unit mean variance per vertex
     coeffs = _ar1(rng, frames, fps, PATCH_TIMESCALE_S, (len(centres), 3))  # (T, P, 3)
-    smooth = np.einsum("tpk,pa->tak", coeffs, patch)
+    # (T, A, 3) as one 2-D product: einsum or a broadcast matmul take ~10 s a shot here, this 0.3 s.
+    frames_p = coeffs.transpose(1, 0, 2).reshape(len(centres), -1)
+    smooth = (patch.T @ frames_p).reshape(len(points), frames, 3).transpose(1, 0, 2)
     single = _ar1(rng, frames, fps, VERTEX_TIMESCALE_S, (len(moving), 3))
     noise = np.sqrt(PATCH_SHARE) * smooth + np.sqrt(1.0 - PATCH_SHARE) * single
     rms_cm = float(np.sqrt(np.mean(np.sum(noise.astype(np.float64) ** 2, axis=2))))

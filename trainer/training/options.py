@@ -39,7 +39,7 @@ class TrainOptions:
     threads: int = 2  # torch intra-op threads on the CPU
     seed: int = 0
     device: str = "auto"  # auto | cpu | cuda
-    amp: bool = True  # bfloat16 autocast on CUDA (never on the CPU)
+    amp: bool = True  # bfloat16 autocast on CUDA and on CPUs with bf16 hardware (precision.use_bf16)
     augment: dict = field(default_factory=dict)  # AugmentRanges fields
     max_train_frames: int = 0  # 0 = all; otherwise an even subsample (CI)
     max_val_frames: int = 0

@@ -37,6 +37,7 @@ from trainer.training.dataset import (
 from trainer.training.metrics import loss_to_rmse_mm
 from trainer.training.networks import ConvFaceNet, build_network, component_scales, pca_basis
 from trainer.training.options import TrainOptions
+from trainer.training.precision import use_bf16
 from trainer.training.runs import (
     RunLog,
     load_checkpoint,
@@ -116,7 +117,7 @@ def predict(
 
 
 def _autocast(device: torch.device, enabled: bool = True):
-    return torch.autocast(device_type=device.type, dtype=torch.bfloat16, enabled=enabled and device.type == "cuda")
+    return torch.autocast(device_type=device.type, dtype=torch.bfloat16, enabled=use_bf16(device.type, enabled))
 
 
 def _to_memory_format(x: torch.Tensor, device: torch.device) -> torch.Tensor:
