@@ -29,11 +29,20 @@ from formats.cvfiles import video_capture
 from formats.media import open_frames
 
 STREAM_TIMEOUT_MS = 5000  # a network stream silent this long is treated as lost
+# A file that fails at the same frame this many times in a row, and has not changed for this long, is
+# damaged there; retrying cannot help. (A file still being written changes; a live camera is retried for
+# ever: it may be plugged back in.)
+RECORDING_TRIES = 3
+RECORDING_STABLE_S = 2.0
 LIVE_URL_SCHEMES = ("rtsp://", "rtsps://", "rtmp://", "http://", "https://", "udp://", "tcp://", "srt://")
 
 
 class SourceError(FacecapError, RuntimeError):
     """The source failed or disappeared; retrying may help (a camera unplugged, a stream dropped)."""
+
+
+class SourceMissing(SourceError):
+    """A recording that is not there (yet): waited for, for a bounded time (it may still be copying)."""
 
 
 class SourceConfigError(FacecapError, ValueError):
@@ -107,6 +116,10 @@ class Source(abc.ABC):
 
     @abc.abstractmethod
     def close(self) -> None: ...
+
+    def fingerprint(self):
+        """Something that changes while a recording's file is still being written (None: not a file)."""
+        return None
 
     def describe(self) -> str:
         size = "?" if self._size is None else f"{self._size[0]}x{self._size[1]}"
@@ -204,9 +217,16 @@ class FileSource(Source):
         self._frames = None
         self._index = 0
 
+    def fingerprint(self):
+        try:
+            stat = os.stat(self.path)
+        except (OSError, ValueError):
+            return None
+        return stat.st_size, stat.st_mtime_ns
+
     def _open_media(self):
         if not any(ch in str(self.path) for ch in "*?[") and not os.path.exists(self.path):
-            raise SourceError(f"{self.path}: no such file or directory")
+            raise SourceMissing(f"{self.path}: no such file or directory yet")
         return open_frames(self.path, fps=self.fps_override)
 
     def open(self, resume_from: int = 0) -> "FileSource":
@@ -484,6 +504,9 @@ class RotatedSource(Source):
             frame.image = cv2.rotate(frame.image, self._CODES[self.degrees])
         return frame
 
+    def fingerprint(self):
+        return self.inner.fingerprint()
+
     def close(self) -> None:
         self.inner.close()
 
@@ -563,7 +586,8 @@ class ReconnectingSource:
     """Keeps a source alive: on failure it reports, backs off (0.25 s doubling to 8 s) and reopens.
 
     `read(timeout_s)` returns a SourceFrame, or None when no frame came in time (source lost and being
-    retried); `.ended` is True once a recording has played out. A recording reopens where it stopped.
+    retried); `.ended` is True once a recording has played out. A recording reopens where it stopped, and
+    gives up (`.gave_up` holds why) after RECORDING_TRIES failures in a row at the same frame.
     """
 
     def __init__(
@@ -572,8 +596,11 @@ class ReconnectingSource:
         on_event: Callable[[SourceEvent], None] | None = None,
         backoff_s: tuple[float, float] = (0.25, 8.0),
         max_failures: int | None = None,
+        missing_timeout_s: float | None = None,
     ):
         self.source = source
+        self.missing_timeout_s = missing_timeout_s
+        self._missing_since_ns: int | None = None
         self.on_event = on_event or (lambda event: None)
         self.backoff_min_s, self.backoff_max_s = backoff_s
         self.max_failures = max_failures
@@ -585,6 +612,11 @@ class ReconnectingSource:
         self._retry_at_ns = 0
         self._backoff_s = self.backoff_min_s
         self._opened_once = False
+        self.gave_up: str | None = None
+        self._tries_here = 0  # failures in a row of a recording at frame `_delivered`
+        self._failed_at = -1
+        self._failed_fingerprint = None
+        self._stable_since_ns = 0
 
     @property
     def ended(self) -> bool:
@@ -620,9 +652,13 @@ class ReconnectingSource:
         try:
             resume = 0 if self.source.live else self._delivered
             self.source.open(resume_from=resume)
+        except SourceMissing as error:
+            self._missing(str(error))
+            return False
         except SourceError as error:
             self._failed(str(error))
             return False
+        self._missing_since_ns = None
         if self._opened_once:
             self.reconnects += 1
         self._opened_once = True
@@ -634,13 +670,45 @@ class ReconnectingSource:
     def _failed(self, message: str) -> None:
         self.failures += 1
         self.state = "lost"
+        if not self.source.live:
+            # A file still growing (being copied, written) is not damaged yet: only a stable one uses up tries.
+            fingerprint, now_ns = self.source.fingerprint(), time.monotonic_ns()
+            if fingerprint != self._failed_fingerprint:
+                self._stable_since_ns = now_ns
+            self._tries_here = self._tries_here + 1 if self._failed_at == self._delivered else 1
+            self._failed_at, self._failed_fingerprint = self._delivered, fingerprint
+            stable_s = (now_ns - self._stable_since_ns) / 1e9
+            if self._tries_here >= RECORDING_TRIES and stable_s >= RECORDING_STABLE_S:
+                self._give_up(
+                    f"{message} ({self._tries_here} tries at frame {self._delivered}; the file is damaged there)"
+                )
+                return
         if self.max_failures is not None and self.failures > self.max_failures:
-            self.state = "ended"
-            self._event("ended", f"giving up after {self.failures} failures: {message}")
+            self._give_up(f"giving up after {self.failures} failures: {message}")
             return
         self._retry_at_ns = time.monotonic_ns() + int(self._backoff_s * 1e9)
         self._event("failed", f"{message}; retrying in {self._backoff_s:.2f} s")
         self._backoff_s = min(self._backoff_s * 2, self.backoff_max_s)
+
+    def _missing(self, message: str) -> None:
+        """A recording not there yet: wait for it (with back-off) until missing_timeout_s has passed."""
+        now_ns = time.monotonic_ns()
+        self._missing_since_ns = self._missing_since_ns or now_ns
+        waited_s = (now_ns - self._missing_since_ns) / 1e9
+        if self.missing_timeout_s is not None and waited_s >= self.missing_timeout_s:
+            self.failures += 1
+            self._give_up(f"{message}; waited {waited_s:.1f} s for it to appear")
+            return
+        limit = "" if self.missing_timeout_s is None else f" (up to {self.missing_timeout_s:g} s)"
+        self.failures += 1
+        self.state = "lost"
+        self._retry_at_ns = now_ns + int(self._backoff_s * 1e9)
+        self._event("failed", f"{message}; waiting for it to appear{limit}; retrying in {self._backoff_s:.2f} s")
+        self._backoff_s = min(self._backoff_s * 2, self.backoff_max_s)
+
+    def _give_up(self, message: str) -> None:
+        self.state, self.gave_up = "ended", message
+        self._event("ended", message)
 
     def read(self, timeout_s: float = 0.5) -> SourceFrame | None:
         if self.state == "ended":
@@ -663,6 +731,7 @@ class ReconnectingSource:
             self._event("ended", f"{self.source.spec}: end of recording after {self._delivered} frames")
             return None
         self._delivered += 1
+        self._tries_here = 0
         return frame
 
     def close(self) -> None:

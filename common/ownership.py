@@ -37,7 +37,7 @@ import socket
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
-from common.atomic import atomic_write, partial_path
+from common.atomic import atomic_write, named, partial_path
 from common.errors import FacecapError, OutputConflict, OutputExists
 
 log = logging.getLogger("common.ownership")
@@ -368,6 +368,14 @@ def claim_output(directory, name: str, record: OutputRecord, *, paths=(), overwr
     return Claim(directory, name, record, "complete" if entry.state == "complete" else "resume", entry)
 
 
+def refuse_existing(*paths, overwrite: bool = False) -> None:
+    """For a command whose output is a file a person made or looks at (a picture, an exported model): an
+    existing one is replaced only when the command was given --overwrite."""
+    present = [str(p) for p in paths if p is not None and Path(p).exists()]
+    if present and not overwrite:
+        raise OutputExists(f"{', '.join(present)}: already exists; pass --overwrite to replace it, or choose another")
+
+
 def existing_record(directory, name: str) -> OutputRecord | None:
     entry = _read_ledger(Path(directory)).get(name)
     return entry.record if entry else None
@@ -436,9 +444,15 @@ class OutputLock:
                 _describe_owner(previous),
             )
         owner = {"pid": os.getpid(), "host": socket.gethostname(), "command": self.command, "since": _now()}
-        os.ftruncate(fd, 0)
-        os.pwrite(fd, json.dumps(owner).encode(), 0)
-        os.fsync(fd)
+        try:
+            os.ftruncate(fd, 0)
+            os.pwrite(fd, json.dumps(owner).encode(), 0)
+            os.fsync(fd)
+        except OSError as error:  # a full disk: no lock, and no empty lock file left claiming the folder
+            os.close(fd)
+            with contextlib.suppress(OSError):
+                os.unlink(self.path)
+            raise named(error, self.path) from None
         self._fd = fd
         return self
 
