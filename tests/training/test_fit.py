@@ -75,6 +75,8 @@ def test_eval_tells_network_error_from_tracking_noise(tiny_run, small_actor, tmp
     actor, run = tmp_path / "actor", tmp_path / "run"
     shutil.copytree(small_actor, actor)
     shutil.copytree(tiny_run, run)
+    stored = json.loads((run / "options.json").read_text())
+    (run / "options.json").write_text(json.dumps({**stored, "actor_dir": str(actor)}))  # the copy is its actor
     rng = np.random.default_rng(3)
     val_noise = []
     for shot_dir in sorted((actor / "shots").iterdir()):
@@ -83,7 +85,7 @@ def test_eval_tells_network_error_from_tracking_noise(tiny_run, small_actor, tmp
         np.save(shot_dir / "vertices_clean.npy", targets - noise)
         if 'split = "val"' in (shot_dir / "shot.toml").read_text():
             val_noise.append(noise)
-    figures = evaluate_run(run, actor_dir=actor, log=lambda *_: None)
+    figures = evaluate_run(run, log=lambda *_: None, overwrite=True)
     mask = read_card(run / "model.onnx").mask.astype(bool)
     noise = np.concatenate(val_noise)[:, mask]
     expected_mm = 10.0 * np.sqrt(np.mean(np.sum(noise.astype(np.float64) ** 2, axis=2)))
@@ -92,7 +94,9 @@ def test_eval_tells_network_error_from_tracking_noise(tiny_run, small_actor, tmp
     assert vs_clean["rmse_mm"] != figures["rmse_mm"]
     assert set(vs_clean["region_rmse_mm"]) == set(figures["region_rmse_mm"])
     assert "tracked targets vs truth (tracking noise)" in (run / "report.md").read_text()
-    assert "vs_clean" not in evaluate_run(tiny_run, log=lambda *_: None)  # no truth, no such figures
+    for clean in actor.glob("shots/*/vertices_clean.npy"):
+        clean.unlink()
+    assert "vs_clean" not in evaluate_run(run, log=lambda *_: None, overwrite=True)  # no truth, no such figures
 
 
 def test_resume_after_a_crash_repeats_the_uninterrupted_run(small_actor, tmp_path, monkeypatch):
