@@ -132,3 +132,25 @@ def test_live_rig_weights_arrive_as_packets_pylivelinkface_decodes(rig_model):
         np.testing.assert_array_equal(np.float32(face._blend_shapes), arkit_values(card.rig, weights.weights))
         assert any(face._blend_shapes[FaceBlendShape[t.arkit[0].upper() + t.arkit[1:]].value] != 0
                    for t in card.rig.targets if t.arkit)  # fmt: skip
+
+
+def test_targets_and_a_solver_without_a_rig_are_refused_clearly(rig_actor, tmp_path):
+    from facecap.livelink import LiveLinkError, parse_target
+    from trainer.training.export import make_test_model
+
+    assert parse_target("10.0.0.5") == ("10.0.0.5", 11111) and parse_target("ue:12000") == ("ue", 12000)
+    with pytest.raises(LiveLinkError, match="--to 'ue:99999': expected HOST:PORT"):
+        parse_target("ue:99999")
+    plain = tmp_path / "plain.onnx"
+    make_test_model(plain, rig_actor.template, input_hw=INPUT_HW, seed=1)  # no rig
+    context = zmq.Context()
+    _, endpoint = bound_socket(context, zmq.PUSH)
+    config = OnlineConfig(frames=endpoint, publish="tcp://127.0.0.1:*", control="tcp://127.0.0.1:*",
+                          frames_pattern="pull")  # fmt: skip
+    node = OnlineSolver(SolverModel(plain, provider="cpu"), config, context).start()
+    try:
+        with pytest.raises(LiveLinkError, match="has no rig, so it publishes no rig/weights"):
+            stream_livelink(node.endpoints["publish"], node.endpoints["control"], ("127.0.0.1", 9), "anna")
+    finally:
+        node.stop()
+        context.destroy(linger=0)
