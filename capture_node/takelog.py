@@ -103,8 +103,29 @@ def _order(row: TakeRow):
     return (row.started_utc, row.slate, row.take, row.subject)
 
 
-def reconcile(day_dir: Path, row: TakeRow) -> TakeRow:
-    """A row still "recording" whose node is gone: frames, end timecode and state from its take directory."""
+def lock_name(subject: str | None) -> str:
+    """The lock a running node holds in ROWS_DIR (common.ownership.OutputLock): one node per subject and day."""
+    return f".{subject or NO_SUBJECT}.lock"
+
+
+def node_running(day_dir: Path, subject: str | None) -> bool:
+    """Whether a capture node holds this subject's lock on the day directory right now."""
+    try:
+        fd = os.open(day_dir / ROWS_DIR / lock_name(subject), os.O_RDONLY)
+    except FileNotFoundError:
+        return False
+    try:
+        fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
+    except BlockingIOError:
+        return True
+    finally:
+        os.close(fd)  # closing releases a probe lock we got
+    return False
+
+
+def reconcile(day_dir: Path, row: TakeRow, running: bool = False) -> TakeRow:
+    """A row still "recording": frames and end timecode from its take directory; "interrupted" unless its node
+    is still running (then the take is live and keeps its state)."""
     if row.state != "recording":
         return row
     try:
@@ -113,16 +134,18 @@ def reconcile(day_dir: Path, row: TakeRow) -> TakeRow:
         last = reader.read(frames - 1).header.timecode if frames else None
         first = reader.read(0).header.timecode if frames else None
     except (TakeError, OSError) as error:
+        if running:
+            return row
         return TakeRow(**{**asdict(row), "state": "interrupted", "error": f"take unreadable: {error}"})
     return TakeRow(
         **{
             **asdict(row),
-            "state": "interrupted",
+            "state": "recording" if running else "interrupted",
             "frames": frames,
             "tc_start": row.tc_start or (str(first) if first else ""),
             "tc_end": str(last) if last else "",
             "duration_s": round(frames / reader.fps, 3) if reader.fps else 0.0,
-            "error": f"the node stopped while recording; {frames} frames recovered",
+            "error": "" if running else f"the node stopped while recording; {frames} frames recovered",
         }
     )
 
@@ -190,11 +213,18 @@ def rebuild(day_dir: Path) -> list[TakeRow]:
 
 
 def read_day(day_dir) -> list[TakeRow]:
-    """Every subject's rows, the unfinished ones reconciled against their take directories (read only)."""
+    """Every subject's rows, the unfinished ones reconciled against their take directories (read only): a take
+    whose node still runs is "recording" with the frames on disk so far, one whose node is gone "interrupted"."""
     day_dir = Path(day_dir)
     if not (day_dir / ROWS_DIR).is_dir():
         raise TakeLogError(f"{day_dir}: no take log ({ROWS_DIR}/ missing); is it a capture-node --day-dir?")
-    return [reconcile(day_dir, row) for row in all_rows(day_dir)]
+    running = {}
+    rows = []
+    for row in all_rows(day_dir):
+        if row.subject not in running:
+            running[row.subject] = node_running(day_dir, row.subject or None)
+        rows.append(reconcile(day_dir, row, running[row.subject]))
+    return rows
 
 
 def format_table(rows: list[TakeRow]) -> str:

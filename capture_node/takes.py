@@ -19,7 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
-from capture_node.takelog import TakeLog, TakeRow, take_dir_name
+from capture_node.takelog import ROWS_DIR, TakeLog, TakeRow, lock_name, take_dir_name
+from common.ownership import OutputLock
 from formats.take import RECORD_HEADER_BYTES, TakeError, TakeWriter
 from protocol import Frame
 from protocol.fields import check_token
@@ -87,6 +88,9 @@ class DayTakes:
         self.source = source
         self.min_free_bytes = min_free_bytes
         self.on_event = on_event or log.info
+        # One node per subject and day: a second one would interleave takes and rows with the first.
+        self._lock = OutputLock(self.day_dir / ROWS_DIR, "capture-node run", lock_name=lock_name(self.subject))
+        self._lock.acquire()
         self.log = TakeLog(self.day_dir, self.subject)
         for row in self.log.recover():
             self.on_event(f"take {row.directory}: {row.error}")
@@ -310,9 +314,12 @@ class DayTakes:
         return self.circle(last.slate, last.take, circled)
 
     def close(self) -> TakeRow | None:
-        """The node is stopping: close the take being recorded, if any."""
+        """The node is stopping: close the take being recorded, if any, and let another node have the day."""
         with self._control_lock:
-            return self._finish() if self._current is not None else None
+            try:
+                return self._finish() if self._current is not None else None
+            finally:
+                self._lock.release()
 
     def summary(self) -> dict:
         row = self._live_row() if self._current is not None else self._last

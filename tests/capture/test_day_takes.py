@@ -30,7 +30,7 @@ BIN = Path(sys.executable).parent
 START_TC = ("--timecode", "start", "--tc-start", "01:00:00:00")
 
 
-def capture_node(tmp_path: Path, day: Path, frames: int = 900, extra=(), timecode=START_TC) -> Node:
+def capture_node(tmp_path: Path, day: Path, frames: int = 1800, extra=(), timecode=START_TC) -> Node:
     video = tmp_path / "source.mkv"
     if not video.exists():
         write_video(video, frames=frames, size=SIZE)
@@ -153,6 +153,10 @@ def test_kill_9_during_a_take_keeps_the_day(tmp_path):
         done = client.stop()
         assert client.start("7").accepted
         wait_frames(client, 20)  # a couple of closed segments (8 frames each) and an open one
+        live = read_day(day)[1]  # the node still runs: its take is live, not interrupted
+        assert live.state == "recording" and live.frames >= 20
+        second = capture_node(tmp_path, day)  # a second node for the same subject and day is refused
+        assert wait_exit(second, 60) == 4 and "another run is writing here" in second.log_path.read_text()
         os.kill(node.process.pid, signal.SIGKILL)
         wait_exit(node, 10)
     finally:
@@ -184,7 +188,7 @@ def test_kill_9_during_a_take_keeps_the_day(tmp_path):
 
 def test_record_command_line_drives_a_node(tmp_path):
     day = tmp_path / "day1"
-    node = capture_node(tmp_path, day)
+    node = capture_node(tmp_path, day, frames=3600)  # each command starts a Python: slow on a busy machine
     endpoint = control_endpoint(node)
 
     def record(*args):
