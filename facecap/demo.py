@@ -142,6 +142,8 @@ def ensure_model(opts: DemoOptions, actor: Path) -> Path:
             str(opts.seed),
             "--runs-dir",
             str(runs),
+            "--no-export",  # the steps after training run below, each once, each timed in the log
+            "--no-eval",
         ],
         opts.workdir,
     )
@@ -149,8 +151,7 @@ def ensure_model(opts: DemoOptions, actor: Path) -> Path:
     if not new:
         raise DemoError(f"trainer fit wrote no run folder under {runs}")
     run_dir = new[-1]
-    if not (run_dir / "model.onnx").exists():
-        _run("export", [_tool("trainer"), "export", str(run_dir)], opts.workdir)
+    _run("export", [_tool("trainer"), "export", str(run_dir)], opts.workdir)
     _run("evaluate", [_tool("trainer"), "eval", str(run_dir), str(actor)], opts.workdir)
     if opts.int8:
         _run("calibrate int8", [_tool("trainer"), "calibrate", str(run_dir)], opts.workdir)

@@ -75,6 +75,59 @@ def package_edges(imports: list[Import]) -> Counter[tuple[str, str]]:
     return Counter((i.importer, i.imported) for i in imports if i.importer != i.imported)
 
 
+def module_name(source: Path) -> str:
+    """trainer/training/data.py -> trainer.training.data; a package's __init__.py -> the package."""
+    parts = source.with_suffix("").parts
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+
+def module_edges(root: Path = ROOT, within: str = "") -> dict[str, set[str]]:
+    """importer module -> the modules it imports (at the top or inside functions), both under `within`.
+
+    `from package import name` counts as an import of package.name where that is a module of ours."""
+    edges: dict[str, set[str]] = {}
+    for package in PACKAGES:
+        for path in sorted((root / package).rglob("*.py")):
+            source = path.relative_to(root)
+            importer = module_name(source)
+            if not importer.startswith(within):
+                continue
+            targets = edges.setdefault(importer, set())
+            tree = ast.parse(path.read_text(encoding="utf-8"), filename=str(path))
+            for node in ast.walk(tree):
+                for module in _modules(node):
+                    names = [a.name for a in node.names] if isinstance(node, ast.ImportFrom) else []
+                    submodules = [f"{module}.{n}" for n in names if _is_module(root, f"{module}.{n}")]
+                    for target in submodules or [module]:
+                        if target.startswith(within) and target != importer:
+                            targets.add(target)
+    return edges
+
+
+def _is_module(root: Path, dotted: str) -> bool:
+    path = root.joinpath(*dotted.split("."))
+    return path.with_suffix(".py").is_file() or (path / "__init__.py").is_file()
+
+
+def cycles(edges: dict[str, set[str]]) -> list[list[str]]:
+    """Every import cycle (as the module path a -> b -> ... -> a), each found once, by depth-first search."""
+    found, state = [], {}  # state: 1 on the current path, 2 done
+
+    def visit(module: str, path: list[str]) -> None:
+        state[module] = 1
+        for target in sorted(edges.get(module, ())):
+            if state.get(target) == 1:
+                found.append(path[path.index(target) :] + [target])
+            elif target not in state:
+                visit(target, [*path, target])
+        state[module] = 2
+
+    for module in sorted(edges):
+        if module not in state:
+            visit(module, [module])
+    return found
+
+
 def main() -> int:
     imports = project_imports()
     edges = package_edges(imports)
@@ -85,6 +138,10 @@ def main() -> int:
     print(f"\nfunction-level imports of the project's own modules: {len(nested)}")
     for i in nested:
         print(f"  {i.source}:{i.line}  {i.module}")
+    loops = cycles(module_edges())
+    print(f"\nmodule import cycles: {len(loops)}")
+    for loop in loops:
+        print("  " + " -> ".join(loop))
     return 0
 
 

@@ -6,7 +6,7 @@ Read from the source by tests.import_graph (nothing is imported). A failure name
 
 import sys
 
-from tests.import_graph import PACKAGES, ROOT, all_imports, project_imports
+from tests.import_graph import PACKAGES, ROOT, all_imports, cycles, module_edges, project_imports
 
 NODES = {"capture_node", "solver_node", "viewer"}
 BELOW_NODES = {"common", "protocol", "formats"}
@@ -44,9 +44,6 @@ LAZY_OWN = {
     ("bench/solver.py", "trainer.training.export"): "torch",
     ("bench/solver.py", "trainer.training.networks"): "torch",
     ("bench/solver.py", "trainer.training.quantize"): "torch",
-    # `trainer fit` still exports and evaluates (a cycle in trainer.training; issue 11 item 4 removes it).
-    ("trainer/training/train.py", "trainer.training.evaluate"): "fit -> export/eval cycle",
-    ("trainer/training/train.py", "trainer.training.export"): "fit -> export/eval cycle",
 }
 
 
@@ -108,6 +105,31 @@ def test_low_layers_import_only_their_third_party_packages():
 def test_imports_sit_at_the_top_unless_listed():
     bad = nested_violations()
     assert not bad, "\n".join(bad)
+
+
+def test_no_module_imports_itself_back():
+    """Module edges, top-level and function-level imports alike, form no cycle anywhere; in trainer.training
+    train, export, evaluate and quantize share trainer.training.data and none imports another back."""
+    edges = module_edges()
+    assert "trainer.training.data" in edges["trainer.training.export"]
+    assert not edges["trainer.training.train"] & {"trainer.training.export", "trainer.training.evaluate"}
+    loops = cycles(edges)
+    assert not loops, "module import cycles: " + "; ".join(" -> ".join(loop) for loop in loops)
+
+
+def test_the_cycle_finder_finds_a_cycle_through_a_function_level_import(tmp_path):
+    (tmp_path / "trainer" / "training").mkdir(parents=True)
+    for package in PACKAGES:
+        (tmp_path / package).mkdir(exist_ok=True)
+    (tmp_path / "trainer" / "training" / "__init__.py").write_text("")
+    (tmp_path / "trainer" / "training" / "train.py").write_text(
+        "from trainer.training import data\n\n\ndef fit():\n    from trainer.training.export import export_run\n"
+    )
+    (tmp_path / "trainer" / "training" / "export.py").write_text("from trainer.training.train import predict\n")
+    (tmp_path / "trainer" / "training" / "data.py").write_text("import numpy\n")
+    assert cycles(module_edges(tmp_path, "trainer.training")) == [
+        ["trainer.training.export", "trainer.training.train", "trainer.training.export"]
+    ]
 
 
 def test_the_lazy_list_holds_no_stale_entry():

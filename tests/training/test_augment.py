@@ -3,9 +3,9 @@ import pytest
 import torch
 
 from trainer.training.augment import AugmentRanges, augment, sample_rng
+from trainer.training.data import predict
 from trainer.training.dataset import EpochSampler, FrameSet, TrainFrames
 from trainer.training.networks import ConvFaceNet
-from trainer.training.train import predict
 
 
 def _picture():

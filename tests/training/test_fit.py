@@ -1,6 +1,7 @@
 """Tiny fits on a real actor_dir (FFV1 video + vertices.npy, written by ActorWriter): seconds each."""
 
 import json
+import logging
 import shutil
 
 import numpy as np
@@ -8,9 +9,11 @@ import onnx
 import onnxruntime as ort
 import pytest
 import torch
+from click.testing import CliRunner
 
 from formats.model_file import read_card
 from trainer.actordir import ActorDirError
+from trainer.cli import main as trainer_main
 from trainer.training import train as train_module
 from trainer.training.networks import build_network
 from trainer.training.options import load_options
@@ -24,10 +27,33 @@ def _options(tmp_path, **overrides):
     )
 
 
+def _fit_command(actor_dir, tmp_path, *flags):
+    args = ["fit", str(actor_dir), "--preset", "tiny", "--runs-dir", str(tmp_path / "runs")]
+    result = CliRunner().invoke(trainer_main, [*args, "--cache-dir", str(tmp_path / "cache"), *flags])
+    logging.getLogger().handlers.clear()  # the command's handler wrote to the runner's stream
+    return result
+
+
 @pytest.fixture(scope="module")
 def tiny_run(small_actor, tmp_path_factory):
+    """`trainer fit` as a person runs it: train, then its two default steps, export and eval."""
     tmp = tmp_path_factory.mktemp("fit")
-    return fit(small_actor, _options(tmp, epochs=6), quiet=True)
+    result = _fit_command(small_actor, tmp, "--epochs", "6")
+    assert result.exit_code == 0, result.output
+    return tmp / "runs" / "00000-testactor-tiny"
+
+
+def test_fit_only_trains_and_the_cli_skips_export_and_eval_when_told(small_actor, tmp_path):
+    run = fit(small_actor, _options(tmp_path / "lib", epochs=1), quiet=True)
+    assert (run / "checkpoint.pt").is_file() and not (run / "model.onnx").exists()
+    result = _fit_command(small_actor, tmp_path / "cli", "--epochs", "1", "--no-export", "--no-eval")
+    assert result.exit_code == 0, result.output
+    run = tmp_path / "cli" / "runs" / "00000-testactor-tiny"
+    assert (run / "checkpoint.pt").is_file()
+    assert not (run / "model.onnx").exists() and not (run / "eval.json").exists()
+    result = _fit_command(small_actor, tmp_path / "bad", "--no-export", "--eval")
+    assert result.exit_code == 2 and "--eval evaluates the model.onnx this fit exports" in result.output
+    assert not (tmp_path / "bad" / "runs").exists()  # refused before anything was written
 
 
 def test_tiny_fit_loss_falls_and_exports(tiny_run, small_actor):
@@ -66,7 +92,7 @@ def test_tiny_fit_loss_falls_and_exports(tiny_run, small_actor):
 
 
 def test_resume_after_a_crash_repeats_the_uninterrupted_run(small_actor, tmp_path, monkeypatch):
-    straight = fit(small_actor, _options(tmp_path / "a", epochs=4), quiet=True, evaluate_after=False)
+    straight = fit(small_actor, _options(tmp_path / "a", epochs=4), quiet=True)
     real_predict = train_module.predict
     calls = {"n": 0}
 
@@ -78,11 +104,11 @@ def test_resume_after_a_crash_repeats_the_uninterrupted_run(small_actor, tmp_pat
 
     monkeypatch.setattr(train_module, "predict", crash_in_epoch_three)
     with pytest.raises(KeyboardInterrupt):
-        fit(small_actor, _options(tmp_path / "b", epochs=4), quiet=True, evaluate_after=False)
+        fit(small_actor, _options(tmp_path / "b", epochs=4), quiet=True)
     monkeypatch.setattr(train_module, "predict", real_predict)
     crashed = tmp_path / "b" / "runs" / "00000-testactor-tiny"
     assert load_checkpoint(crashed)["epoch"] == 1  # epochs 1-2 kept, epoch 3 lost
-    fit(resume=crashed, quiet=True, evaluate_after=False)
+    fit(resume=crashed, quiet=True)
     a, b = load_checkpoint(straight), load_checkpoint(crashed)
     assert b["epoch"] == 3 and [r["epoch"] for r in read_metrics(crashed)] == [1, 2, 3, 4]
     for key in a["model"]:

@@ -1,6 +1,7 @@
 """`trainer fit | eval | export | calibrate`: the training commands (registered in trainer/cli.py).
 
-    trainer fit actor_dir/ --preset quick              # a numbered run folder under runs/
+    trainer fit actor_dir/ --preset quick              # a numbered run folder under runs/, exported, evaluated
+    trainer fit actor_dir/ --no-export --no-eval       # train only; export and eval later, as below
     trainer fit actor_dir/ --preset paper --device cuda
     trainer fit --resume runs/00003-anna-quick/
     trainer eval runs/00003-anna-quick/ [actor_dir/]
@@ -96,10 +97,28 @@ def _settings(ctx, param, values):
     is_flag=True,
     help="Print the resolved options and where each came from (preset, config, flag); train nothing.",
 )
+@click.option(
+    "--export/--no-export",
+    "export_after",
+    default=True,
+    show_default=True,
+    help="After training, export model.onnx (the step `trainer export RUN_DIR` runs).",
+)
+@click.option(
+    "--eval/--no-eval",
+    "evaluate_after",
+    default=None,
+    help="Then evaluate the exported model (the step `trainer eval RUN_DIR`) [default: with --export].",
+)
 @log_options
-def fit(actor_dir, preset, resume, settings, dry_run, log_level, log_json, **flags):
-    """Train a face network on ACTOR_DIR; writes runs/NNNNN-<actor>-<preset>/ with model.onnx and a report."""
+def fit(actor_dir, preset, resume, settings, dry_run, export_after, evaluate_after, log_level, log_json, **flags):
+    """Train a face network on ACTOR_DIR; writes runs/NNNNN-<actor>-<preset>/, then exports model.onnx and
+    evaluates it (each step skipped with --no-export / --no-eval)."""
     setup_logging("trainer", log_level, log_json)
+    if evaluate_after is None:
+        evaluate_after = export_after
+    elif evaluate_after and not export_after:
+        raise click.UsageError("--eval evaluates the model.onnx this fit exports; drop --no-export or add --no-eval")
     if resume:
         if dry_run:
             from trainer.training.runs import read_options
@@ -110,6 +129,7 @@ def fit(actor_dir, preset, resume, settings, dry_run, log_level, log_json, **fla
 
         with logging_redirect_tqdm():  # log lines above the epoch bars
             run_dir = run_fit(actor_dir, resume=resume)
+            _after_fit(run_dir, actor_dir, export_after, evaluate_after)
     else:
         if actor_dir is None:
             raise click.UsageError("give ACTOR_DIR (or --resume RUN_DIR)")
@@ -120,7 +140,23 @@ def fit(actor_dir, preset, resume, settings, dry_run, log_level, log_json, **fla
 
         with logging_redirect_tqdm():
             run_dir = run_fit(actor_dir, options)
+            _after_fit(run_dir, actor_dir, export_after, evaluate_after)
     click.echo(f"run folder: {run_dir}")
+
+
+def _after_fit(run_dir: Path, actor_dir: Path | None, export_after: bool, evaluate_after: bool) -> None:
+    """The steps after training, as `trainer export` and `trainer eval` run them, logged to the run's log.txt."""
+    from trainer.training.runs import RunLog
+
+    log = RunLog(run_dir)
+    if export_after:
+        from trainer.training.export import export_run  # torch
+
+        export_run(run_dir, actor_dir, log=log)
+    if evaluate_after:
+        from trainer.training.evaluate import evaluate_run  # torch
+
+        evaluate_run(run_dir, actor_dir, log=log)
 
 
 def _resolved(ctx: click.Context, preset: str, settings: dict, flags: dict):

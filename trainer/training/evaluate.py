@@ -19,8 +19,8 @@ from common.atomic import atomic_write
 from formats.model_file import read_card
 from protocol.model_card import ModelCard
 from trainer.training import metrics, plots
+from trainer.training.data import load_data, open_actor
 from trainer.training.runs import RunError, read_metrics, read_options, write_json
-from trainer.training.train import load_data, open_actor
 
 
 def open_session(model_path) -> ort.InferenceSession:

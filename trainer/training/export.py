@@ -27,10 +27,10 @@ from formats.rigsolve import SolveSettings
 from protocol.model_card import ModelCard
 from protocol.topology import topology_hash
 from trainer.training.confidence import DEFINITION, calibrate_threshold, coefficient_stats
+from trainer.training.data import animated_indices, load_data, open_actor, predict
 from trainer.training.metrics import rmse_mm
 from trainer.training.networks import COEFF_COUNT, ConvFaceNet, build_network, component_scales, pca_basis
 from trainer.training.runs import RunError, load_checkpoint, read_options
-from trainer.training.train import animated_indices, load_data, open_actor, predict
 
 OPSET = 17
 ROUND_TRIP_TOLERANCE_CM = 1e-4

@@ -29,10 +29,10 @@ from onnxruntime.quantization import (
 from common.atomic import atomic_path
 from common.ownership import sha256_file
 from formats.model_file import read_card
+from trainer.training.data import animated_indices, load_data, open_actor
 from trainer.training.evaluate import run_onnx
 from trainer.training.metrics import rmse_mm
 from trainer.training.runs import RunError, read_options, write_json
-from trainer.training.train import animated_indices, load_data, open_actor
 
 
 class FrameReader(CalibrationDataReader):

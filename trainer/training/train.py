@@ -10,6 +10,8 @@ algorithms and a fixed seed per epoch, so a run (and a resumed run) repeats bit 
     trainer fit actor_dir/ --preset paper          # one GPU, hours
     trainer fit --resume runs/00003-anna-quick/    # after a crash or Ctrl-C: loses at most one epoch
 
+`fit()` only trains; `trainer fit` then runs export and eval as their own steps (trainer/training/cli.py).
+
 Must never: overwrite a good checkpoint with a diverged one, train on an actor_dir that failed its check,
 or augment validation frames.
 """
@@ -24,16 +26,17 @@ from tqdm import tqdm
 
 from common.atomic import atomic_write
 from common.errors import FacecapError
-from trainer.actordir import load_actor
 from trainer.training.augment import AugmentRanges
-from trainer.training.dataset import (
-    EpochSampler,
-    FrameSet,
-    TrainFrames,
-    load_split,
-    whitening_stats,
-    worker_init,
+from trainer.training.data import (
+    FitError,
+    animated_indices,
+    autocast,
+    load_data,
+    open_actor,
+    predict,
+    to_memory_format,
 )
+from trainer.training.dataset import EpochSampler, FrameSet, TrainFrames, whitening_stats, worker_init
 from trainer.training.metrics import loss_to_rmse_mm
 from trainer.training.networks import ConvFaceNet, build_network, component_scales, pca_basis
 from trainer.training.options import TrainOptions
@@ -55,10 +58,6 @@ class TrainingDiverged(FacecapError, RuntimeError):
     """The loss became NaN/inf; the last good checkpoint is kept."""
 
 
-class FitError(FacecapError, RuntimeError):
-    """A fit that cannot start (no validation shots, ...); the message says what to fix."""
-
-
 def pick_device(requested: str) -> torch.device:
     if requested == "cuda" or (requested == "auto" and torch.cuda.is_available()):
         if not torch.cuda.is_available():
@@ -75,52 +74,6 @@ def configure_torch(options: TrainOptions, device: torch.device) -> None:
         torch.backends.cudnn.benchmark = True
         torch.backends.cuda.matmul.allow_tf32 = True
         torch.backends.cudnn.allow_tf32 = True
-
-
-def open_actor(actor_dir):
-    """load_actor with its full problem list (ActorDirError) before any training work starts."""
-    return load_actor(actor_dir)
-
-
-def load_data(actor, actor_dir, options: TrainOptions) -> tuple[FrameSet, FrameSet]:
-    if not actor.train_shots:
-        raise FitError(f'{actor_dir}: no shots with split = "train" in their shot.toml')
-    if not actor.val_shots:
-        raise FitError(f'{actor_dir}: no shots with split = "val"; hold out at least one shot for validation')
-    train = load_split(actor, actor_dir, actor.train_shots, options.input_hw, options.cache_dir, "train")
-    val = load_split(actor, actor_dir, actor.val_shots, options.input_hw, options.cache_dir, "val")
-    return train.subsample(options.max_train_frames), val.subsample(options.max_val_frames)
-
-
-def animated_indices(template) -> np.ndarray:
-    mask = getattr(template, "mask", None)
-    return np.arange(len(template.vertices)) if mask is None else np.flatnonzero(np.asarray(mask, bool))
-
-
-@torch.no_grad()
-def predict(
-    net: ConvFaceNet, images: np.ndarray, device: torch.device, batch_size: int = 128, desc: str | None = None
-) -> tuple[np.ndarray, np.ndarray]:
-    """Network outputs (vertices (T, V, 3) cm, coeffs (T, K)) for uint8 images (T, H, W); never augmented."""
-    net.eval()
-    vertices = np.empty((len(images), net.vertex_count, 3), np.float32)
-    coeffs = np.empty((len(images), net.coeff_count), np.float32)
-    starts = range(0, len(images), batch_size)
-    for start in tqdm(starts, desc=desc, unit="batch", leave=False, disable=desc is None, dynamic_ncols=True):
-        batch = torch.from_numpy(np.array(images[start : start + batch_size])[:, None]).to(device)
-        with _autocast(device):
-            v, c = net(_to_memory_format(batch, device))
-        vertices[start : start + len(batch)] = v.float().cpu().numpy()
-        coeffs[start : start + len(batch)] = c.float().cpu().numpy()
-    return vertices, coeffs
-
-
-def _autocast(device: torch.device, enabled: bool = True):
-    return torch.autocast(device_type=device.type, dtype=torch.bfloat16, enabled=enabled and device.type == "cuda")
-
-
-def _to_memory_format(x: torch.Tensor, device: torch.device) -> torch.Tensor:
-    return x.contiguous(memory_format=torch.channels_last) if device.type == "cuda" else x
 
 
 def masked_mse(pred: torch.Tensor, target: torch.Tensor, animated: torch.Tensor) -> torch.Tensor:
@@ -151,10 +104,12 @@ def new_network(options: TrainOptions, actor, train: FrameSet, run_dir: Path, lo
     return net
 
 
-def fit(
-    actor_dir=None, options: TrainOptions | None = None, resume=None, quiet: bool = False, evaluate_after: bool = True
-) -> Path:
-    """Train (or resume) a run; returns its folder. Exports model.onnx and evaluates at the end."""
+def fit(actor_dir=None, options: TrainOptions | None = None, resume=None, quiet: bool = False) -> Path:
+    """Train (or resume) a run; returns its folder, holding checkpoint.pt, options.json and the log.
+
+    Only trains: export (`trainer.training.export.export_run`) and evaluation
+    (`trainer.training.evaluate.evaluate_run`) are the next steps, which `trainer fit` runs unless told not to.
+    """
     if resume:
         run_dir = Path(resume)
         options, stored_actor_dir = read_options(run_dir)
@@ -198,12 +153,6 @@ def fit(
 
     if start_epoch < options.epochs:
         train_epochs(net, optimizer, train, val, actor, options, device, run_dir, log, start_epoch, history)
-    if evaluate_after:
-        from trainer.training.evaluate import evaluate_run
-        from trainer.training.export import export_run
-
-        export_run(run_dir, actor_dir, log=log)
-        evaluate_run(run_dir, actor_dir, log=log)
     return run_dir
 
 
@@ -257,9 +206,9 @@ def train_epochs(
             )
             for group in optimizer.param_groups:
                 group["lr"], group["betas"] = lr, (b1, ADAM_BETA2)
-            images = _to_memory_format(images.to(device, non_blocking=True), device)
+            images = to_memory_format(images.to(device, non_blocking=True), device)
             target = targets[indices.to(device, non_blocking=True)]
-            with _autocast(device, options.amp):
+            with autocast(device, options.amp):
                 vertices, _ = net(images)
             loss = masked_mse(vertices.float(), target, animated)
             value = float(loss.detach())
