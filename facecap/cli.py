@@ -4,6 +4,7 @@ facecap demo                      # synthetic actor end to end, with a summary
 facecap run shoot.toml --role solver
 facecap keys keys/                # CURVE key pairs for every role
 facecap record --connect tcp://127.0.0.1:5560 --control tcp://127.0.0.1:5561 --out take01/
+facecap livelink --to 127.0.0.1:11111 --subject anna   # rig/weights as Live Link Face packets
 
 This module only parses options and wires the parts together (the launcher's sequencing included).
 """
@@ -18,10 +19,11 @@ from tqdm import tqdm
 
 from common.cli import CONTEXT, Command, Group, config_option, log_options, setup_logging
 from common.config import read_config
-from common.errors import FacecapError
+from common.errors import FacecapError, PeerUnavailable
 from common.logs import announce_ready
 from facecap.demo import DemoOptions
 from facecap.demo import demo as run_demo
+from facecap.livelink import DEFAULT_PORT, parse_target, stream_livelink
 from facecap.processes import Node, check_options, config_argv, stop_all
 from facecap.recorder import record_stream
 from protocol.curve import CurveClient, generate_keypair
@@ -104,6 +106,12 @@ def run(shoot: Path, roles: tuple[str, ...], logs: Path, log_level: str, log_jso
             f"{shoot}: unknown section(s) {unknown}; expected {sorted(ROLES)} and [shoot]", param_hint="SHOOT.toml"
         )
     chosen = roles or tuple(r for r in ("solver", "recorder", "viewer", "capture") if r in cfg)
+    if not chosen:  # nothing to start: without this the watch loop below waits on no node for ever
+        raise click.BadParameter(
+            f"{shoot}: no node to start; expected one or more sections of {sorted(ROLES)} "
+            "(see facecap/shoot.example.toml)",
+            param_hint="SHOOT.toml",
+        )
     missing = [r for r in chosen if r not in cfg]
     if missing:
         raise click.BadParameter(f"{shoot}: no [{missing[0]}] section for --role {missing[0]}", param_hint="--role")
@@ -166,6 +174,12 @@ def keys(directory: Path, roles: tuple[str, ...]):
     help="Folder for vertices.pc2, mesh.obj, stream.fcrec and frames.json.",
 )
 @click.option("--encoding", type=click.Choice(["f32", "f16", "pca"]), default="f32", help="Topic to record.")
+@click.option(
+    "--timeout-s",
+    type=click.FloatRange(min=0.1),
+    default=60.0,
+    help="How long to wait for the solver's describe answer on --control before giving up (exit 5).",
+)
 @click.option("--frames", type=click.IntRange(min=1), default=None, help="Stop after N frames.")
 @click.option(
     "--idle-stop-s",
@@ -187,14 +201,30 @@ def keys(directory: Path, roles: tuple[str, ...]):
     metavar="NAME.key",
     help="CURVE: the solver's public key (secures --connect and --control).",
 )
+@click.option("--overwrite", is_flag=True, help="Replace an earlier recording in --out (once this one has frames).")
+@click.option("--append", is_flag=True, help="Add to an earlier recording in --out (the same model only).")
 @log_options
 @config_option()
 def record(
-    connect, control, out_dir, encoding, frames, idle_stop_s, curve_secret, curve_server_key, log_level, log_json
+    connect,
+    control,
+    out_dir,
+    encoding,
+    timeout_s,
+    frames,
+    idle_stop_s,
+    curve_secret,
+    curve_server_key,
+    overwrite,
+    append,
+    log_level,
+    log_json,
 ):
     """Record a solver's vertex stream losslessly to a PC2 point cache (+ template OBJ and raw stream)."""
     setup_logging("recorder", log_level, log_json)
     curve = None
+    if overwrite and append:
+        raise click.UsageError("--overwrite and --append exclude each other")
     if curve_secret or curve_server_key:
         if not (curve_secret and curve_server_key):
             raise click.UsageError("CURVE needs both --curve-secret and --curve-server-key")
@@ -207,13 +237,76 @@ def record(
             encoding=encoding,
             frames=frames,
             idle_stop_s=idle_stop_s,
+            describe_timeout_s=timeout_s,
             curve=curve,
             progress=bar,
+            overwrite=overwrite,
+            append=append,
             on_ready=lambda: announce_ready(log, connect=connect),
         )
+    if not result.frames_added:
+        raise PeerUnavailable(f"no frame arrived from {connect}; {out_dir} left as it was")
     click.echo(
         f"recorded {result.frames} frames to {result.cache_path} (gaps {result.sequence_gaps}, "
         f"restarts {result.restarts}, latency p50 {result.latency_ms_p50:.1f} ms p99 {result.latency_ms_p99:.1f} ms)"
+    )
+
+
+@main.command(cls=Command, context_settings=CONTEXT)
+@click.option("--connect", default=VERTS_ENDPOINT, metavar="ENDPOINT", help="Solver stream (PUB) with rig/weights.")
+@click.option(
+    "--control", default=CONTROL_ENDPOINT, metavar="ENDPOINT", help="Solver control socket (REP) for describe."
+)
+@click.option(
+    "--to",
+    "target",
+    default=f"127.0.0.1:{DEFAULT_PORT}",
+    metavar="HOST:PORT",
+    help="Where Unreal's Live Link Face source listens (its default port is 11111).",
+)
+@click.option("--subject", default="facecap", help="Live Link subject name the engine shows.")
+@click.option("--device-id", default=None, help="Device id sent with every packet [default: stable per subject].")
+@click.option("--frames", type=click.IntRange(min=1), default=None, help="Stop after N packets.")
+@click.option(
+    "--idle-stop-s",
+    type=click.FloatRange(min=0.1),
+    default=None,
+    help="Stop when no weights came for this long after the first [default: run until Ctrl-C].",
+)
+@click.option(
+    "--curve-secret",
+    type=click.Path(exists=True, dir_okay=False),
+    default=None,
+    metavar="NAME.key_secret",
+    help="CURVE: this client's key pair; needs --curve-server-key.",
+)
+@click.option(
+    "--curve-server-key",
+    type=click.Path(exists=True, dir_okay=False),
+    default=None,
+    metavar="NAME.key",
+    help="CURVE: the solver's public key (secures --connect and --control).",
+)
+@log_options
+@config_option()
+def livelink(
+    connect, control, target, subject, device_id, frames, idle_stop_s, curve_secret, curve_server_key, log_level,
+    log_json,
+):  # fmt: skip
+    """Send a solver's rig/weights to Unreal as Live Link Face UDP packets (ARKit curves, no plugin)."""
+    setup_logging("livelink", log_level, log_json)
+    curve = None
+    if curve_secret or curve_server_key:
+        if not (curve_secret and curve_server_key):
+            raise click.UsageError("CURVE needs both --curve-secret and --curve-server-key")
+        curve = CurveClient.from_files(curve_secret, curve_server_key)
+    result = stream_livelink(
+        connect, control, parse_target(target), subject, device_id=device_id, frames=frames,
+        idle_stop_s=idle_stop_s, curve=curve,
+    )  # fmt: skip
+    click.echo(
+        f"sent {result.packets} Live Link Face packets for subject {result.subject} (device {result.device_id}); "
+        f"curves sent as 0: {', '.join(result.missing) or 'none'}"
     )
 
 

@@ -29,13 +29,16 @@ from formats.mesh import Mesh, write_obj_sequence
 from formats.pointcache import NpyStreamWriter, PC2Writer, PointCacheError, read_pc2, read_pc2_header
 from formats.preprocess import preprocess
 from formats.take import MANIFEST, TakeError, TakeReader
-from formats.usd import require_usd, write_usd
+from formats.usd import BlendShapes, require_usd, write_usd
+from formats.weights_csv import needs_rig_csv, write_livelink_csv, write_rig_csv
+from solver_node.filtering import FilterSettings
 from solver_node.model import SolverModel
 from solver_node.owned_cache import PRODUCER, OwnedCache
+from solver_node.rig import RigOutput, parse_vertex_filter, parse_weight_filter, timecodes, vertex_filter
 
 log = logging.getLogger("solver_node.batch")
 
-FORMATS = ("pc2", "npy", "obj", "usd")
+FORMATS = ("pc2", "npy", "obj", "usd", "weights-csv")
 FLUSH_INTERVAL_S = 2.0  # how much solved work a kill can cost at most
 CHECKPOINT_FRAMES = 256  # ... and at most this many frames: a resume starts from the last checkpoint
 PREFETCH_BATCHES = 3
@@ -95,6 +98,7 @@ class _Input:
                 )
             self.frame_count = self._take.frame_count
             self.fps = self._take.fps
+            self.start_timecode = self._take.read(0).header.timecode if self.frame_count else None
             self.crop = tuple(crop) if crop else tuple(self._take.crop)
         else:
             try:
@@ -103,6 +107,7 @@ class _Input:
                 raise BatchError(str(error)) from None
             self.frame_count = self._source.frame_count
             self.fps = self._source.fps
+            self.start_timecode = None
             self.crop = tuple(crop) if crop else tuple(model.card.crop)
             size = tuple(self._source.size)
             if crop is None and size != tuple(model.card.source_size):
@@ -180,13 +185,25 @@ def solve_inputs(
     overwrite: bool = False,
     crop=None,
     progress: bool = True,
+    rig: bool = True,
+    rig_filter: str = "default",
+    vertex_filter: str = "off",
 ) -> list[BatchResult]:
     out_dir = Path(out_dir)
+    rig_output = RigOutput.from_card(model.card, parse_weight_filter(rig_filter)) if rig else None
+    if "weights-csv" in formats and rig_output is None:
+        raise BatchError(
+            f"{model.path}: --formats weights-csv needs the model's rig, but "
+            + ("--no-rig was given" if not rig else "this model has none (export it from an actor_dir with rig/)")
+        )
+    filters = (rig_output, parse_vertex_filter(vertex_filter))
     with OutputLock(out_dir, PRODUCER):  # one writer per folder: a second run is refused naming this one
-        return _solve_locked(model, inputs, out_dir, batch_size, formats, overwrite, crop, progress)
+        return _solve_locked(model, inputs, out_dir, batch_size, formats, overwrite, crop, progress, filters)
 
 
-def _solve_locked(model, inputs, out_dir: Path, batch_size, formats, overwrite: bool, crop, progress) -> list:
+def _solve_locked(
+    model, inputs, out_dir: Path, batch_size, formats, overwrite: bool, crop, progress, filters=(None, None)
+) -> list:
     sources = [_Input(Path(p), model, crop) for p in inputs]
     names = [s.name for s in sources]
     duplicates = sorted({n for n in names if names.count(n) > 1})
@@ -206,19 +223,36 @@ def _solve_locked(model, inputs, out_dir: Path, batch_size, formats, overwrite: 
     results = []
     for source in sources:
         try:
-            results.append(_solve_one(model, source, out_dir, batch_size, list(formats), overwrite, progress))
+            results.append(_solve_one(model, source, out_dir, batch_size, list(formats), overwrite, progress, *filters))
         finally:
             source.close()
     return results
 
 
 def _solve_one(
-    model, source: _Input, out_dir: Path, batch_size: int, formats: list[str], overwrite: bool, progress: bool
+    model,
+    source: _Input,
+    out_dir: Path,
+    batch_size: int,
+    formats: list[str],
+    overwrite: bool,
+    progress: bool,
+    rig_output: RigOutput | None = None,
+    vertex_settings: FilterSettings | None = None,
 ) -> BatchResult:
     pc2_path = out_dir / f"{source.name}.pc2"
-    outputs = _output_paths(out_dir, source.name, formats)
+    outputs = _output_paths(out_dir, source.name, formats, rig_output)
     result = BatchResult(source.path, source.frame_count, outputs)
-    owned = OwnedCache(out_dir, source.name, model, source.path, source.crop, outputs, overwrite)
+    owned = OwnedCache(
+        out_dir,
+        source.name,
+        model,
+        source.path,
+        source.crop,
+        outputs,
+        overwrite,
+        _result_options(rig_output, vertex_settings),
+    )
     if owned.already_solved():
         log.info(
             "%s: already solved (%d frames in %s); skipping",
@@ -262,6 +296,7 @@ def _solve_one(
     )
     done = start
     last_flush, last_checkpoint = time.monotonic(), start
+    smooth = vertex_filter(model.card, vertex_settings) if vertex_settings is not None else None
     try:
         while True:
             item = batches.get()
@@ -273,6 +308,8 @@ def _solve_one(
             if first != done:
                 raise BatchError(f"{source.path}: internal order error, expected frame {done}, got {first}")
             vertices, _ = model.solve(images)
+            if smooth is not None:  # a resumed run starts the filter afresh at its first frame
+                vertices = np.stack([smooth(v, (first + i) / source.fps) for i, v in enumerate(vertices)])
             writer.append(vertices)
             owned.appended(vertices)
             done += len(images)
@@ -301,7 +338,7 @@ def _solve_one(
     written = read_pc2_header(pc2_path)["sample_count"]
     if written != source.frame_count:
         raise BatchError(f"{pc2_path}: {written} samples after closing, expected {source.frame_count}")
-    _write_derived(model, pc2_path, out_dir, source.name, formats, source.fps)
+    _write_derived(model, pc2_path, out_dir, source.name, formats, source.fps, rig_output, source.start_timecode)
     if "pc2" not in formats:
         pc2_path.unlink()
     owned.complete(source.frame_count)
@@ -309,17 +346,47 @@ def _solve_one(
     return result
 
 
-def _output_paths(out_dir: Path, name: str, formats: list[str]) -> list[Path]:
+def _result_options(rig_output: RigOutput | None, vertex_settings: FilterSettings | None) -> dict:
+    """The options besides model, footage and crop that change what a cache holds (compared on a rerun)."""
+    options = {}
+    if vertex_settings is not None and vertex_settings.enabled:
+        options["vertex_filter"] = repr(vertex_settings.groups)
+    if rig_output is not None and rig_output.weight_filter.enabled:
+        options["rig_filter"] = repr(rig_output.weight_filter.groups)
+    return options
+
+
+def _output_paths(out_dir: Path, name: str, formats: list[str], rig_output: RigOutput | None = None) -> list[Path]:
     paths = {
-        "pc2": out_dir / f"{name}.pc2",
-        "npy": out_dir / f"{name}.npy",
-        "obj": out_dir / f"{name}_obj",
-        "usd": out_dir / f"{name}.usdc",
+        "pc2": [out_dir / f"{name}.pc2"],
+        "npy": [out_dir / f"{name}.npy"],
+        "obj": [out_dir / f"{name}_obj"],
+        "usd": [out_dir / f"{name}.usdc"],
+        "weights-csv": [out_dir / f"{name}_weights.csv"],
     }
-    return [paths[f] for f in formats]
+    if rig_output is not None and needs_rig_csv(rig_output.rig):
+        paths["weights-csv"].append(out_dir / f"{name}_rig.csv")
+    return [p for f in formats for p in paths[f]]
 
 
-def _write_derived(model, pc2_path: Path, out_dir: Path, name: str, formats: list[str], fps: float) -> None:
+def _rig_weights(rig_output: RigOutput, vertices, fps: float) -> np.ndarray:
+    """(T, N) weights of the finished cache, solved a chunk at a time, filtered as online would."""
+    chunks = [
+        rig_output.solve.solve_many(vertices[i : i + NPY_COPY_FRAMES]) for i in range(0, len(vertices), NPY_COPY_FRAMES)
+    ]
+    return rig_output.filter_many(np.concatenate(chunks), np.arange(len(vertices)) / fps)
+
+
+def _write_derived(
+    model,
+    pc2_path: Path,
+    out_dir: Path,
+    name: str,
+    formats: list[str],
+    fps: float,
+    rig_output: RigOutput | None = None,
+    start_timecode=None,
+) -> None:
     """The .npy, OBJ sequence and USD, from the finished PC2 (memory-mapped, chunked: never the whole shot
     in RAM, except inside USD's own writer, whose size require_usd bounded)."""
     vertices = read_pc2(pc2_path)
@@ -336,13 +403,23 @@ def _write_derived(model, pc2_path: Path, out_dir: Path, name: str, formats: lis
     mesh = Mesh(card.rest, card.triangles.astype(np.int32), card.mask.astype(bool), dict(card.regions))
     if "obj" in formats:
         write_obj_sequence(out_dir / f"{name}_obj", vertices, mesh, overwrite=True)
+    weights = None
+    if rig_output is not None and ("weights-csv" in formats or "usd" in formats):
+        weights = _rig_weights(rig_output, vertices, fps)
+    if "weights-csv" in formats:
+        codes = timecodes(len(weights), fps, start_timecode)
+        write_livelink_csv(out_dir / f"{name}_weights.csv", rig_output.rig, weights, codes)
+        if needs_rig_csv(rig_output.rig):
+            write_rig_csv(out_dir / f"{name}_rig.csv", rig_output.rig, weights, codes)
     if "usd" in formats:
+        shapes = None if weights is None else BlendShapes(rig_output.rig.names, card.rig_deltas, weights)
         write_usd(
             out_dir / f"{name}.usdc",
             vertices,
             mesh,
             fps,
             metadata={"model_id": card.model_id, "topology_hash": card.topology_hash, "actor": card.actor},
+            blend_shapes=shapes,
         )
 
 

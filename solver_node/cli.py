@@ -18,12 +18,47 @@ from common.logs import announce_ready
 from formats.preprocess import Crop, PreprocessError
 from protocol.curve import CurveClient, CurveServer
 from protocol.sockets import CONTROL_ENDPOINT, FRAMES_ENDPOINT, VERTS_ENDPOINT
+from solver_node import autoselect
+from solver_node.backends import PRECISIONS, PROVIDERS
 from solver_node.batch import parse_formats, solve_inputs
 from solver_node.frames import parse_encodings
-from solver_node.model import PROVIDER_ORDER, SessionTuning, SolverModel, choose_int8_model
+from solver_node.model import SessionTuning, SolverModel, choose_int8_model
 from solver_node.online import OnlineConfig, OnlineSolver
+from solver_node.rig import parse_vertex_filter, parse_weight_filter
 
 log = logging.getLogger("solver_node")
+
+AUTO_BATCH = 16  # batch mode with --batch 0: backends are compared at this size before the batch size is tuned
+
+
+def _rig_options(function):
+    """The rig output's options, online and batch alike (solver_node.rig)."""
+    options = [
+        click.option(
+            "--rig/--no-rig",
+            "rig",
+            default=True,
+            help="Solve the model's blend-shape rig per frame (rig/weights online, weights-csv and USD in batch); "
+            "needs a model exported from an actor_dir with rig/.",
+        ),
+        click.option(
+            "--rig-filter",
+            default="default",
+            metavar="off|default|GROUP=HZ:BETA,...",
+            help="One Euro filter on the weights, per region group (eyes, mouth, rest): min cut-off Hz and beta, "
+            "e.g. eyes=4:1,mouth=2.5:0.6; default: the settings of solver_node.filtering.",
+        ),
+        click.option(
+            "--vertex-filter",
+            default="off",
+            metavar="off|default|GROUP=HZ:BETA,...",
+            help="The same filter on the vertices (f32/f16 frames and what the rig solves from); off by default: "
+            "per-frame solves are already stable.",
+        ),
+    ]
+    for option in reversed(options):
+        function = option(function)
+    return function
 
 
 def _common(function):
@@ -48,16 +83,18 @@ def _common(function):
         ),
         click.option(
             "--precision",
-            type=click.Choice(["auto", "fp32", "int8"]),
+            type=click.Choice(("auto",) + PRECISIONS),
             default="auto",
-            help="auto = the calibrated int8 model when one exists and the CPU provider runs it "
-            "(about 3.5x faster there), else fp32.",
+            help="auto = measured at start-up: the fastest precision whose vertices stay within 0.1 mm of fp32 "
+            "on the model's check frames (int8 needs MODEL_int8.onnx, bf16 a CPU with AVX-512 BF16 or AMX, "
+            "fp16 TensorRT).",
         ),
         click.option(
             "--provider",
-            type=click.Choice(("auto",) + PROVIDER_ORDER),
+            type=click.Choice(("auto",) + PROVIDERS),
             default="auto",
-            help="Execution provider; auto = TensorRT, then CUDA, then CPU.",
+            help="cpu (onnxruntime), openvino, cuda, tensorrt; auto = measured at start-up, the choice cached "
+            "per model and machine in $FACECAP_CACHE_DIR (default ~/.cache/facecap).",
         ),
         click.option("--threads", type=click.IntRange(0, 256), default=0, help="Intra-op threads; 0 = physical cores."),
         click.option(
@@ -78,7 +115,21 @@ def _common(function):
     return function
 
 
-def _open_model(model_path, int8_path, precision, provider, threads, spin, expect_topology) -> SolverModel:
+def _open_model(
+    model_path, int8_path, precision, provider, threads, spin, expect_topology, batch_sizes=(1,)
+) -> SolverModel:
+    tuning = SessionTuning(intra_op_threads=threads, spin=spin)
+    if "auto" in (provider, precision):
+        model, _ = autoselect.choose(
+            model_path,
+            provider=provider,
+            precision=precision,
+            int8_path=int8_path,
+            batch_sizes=batch_sizes,
+            tuning=tuning,
+            expected_topology=expect_topology,
+        )
+        return model
     int8_path = choose_int8_model(Path(model_path), int8_path and Path(int8_path), precision, provider)
     if int8_path is not None:
         log.info("running the int8 model %s (precision %s)", int8_path, precision)
@@ -87,7 +138,8 @@ def _open_model(model_path, int8_path, precision, provider, threads, spin, expec
         provider=provider,
         expected_topology=expect_topology,
         int8_path=int8_path,
-        tuning=SessionTuning(intra_op_threads=threads, spin=spin),
+        precision=precision,
+        tuning=tuning,
     )
 
 
@@ -114,7 +166,7 @@ def _curve_configs(secret, clients, server_key, connect_bind):
 @click.group(cls=Group, context_settings=CONTEXT)
 @config_option()
 def main():
-    """Solve face vertices from head-cam frames with an actor's model.onnx (onnxruntime)."""
+    """Solve face vertices from head-cam frames with an actor's model.onnx (onnxruntime or OpenVINO)."""
 
 
 @main.command(cls=Command, context_settings=CONTEXT)
@@ -179,6 +231,7 @@ def main():
     metavar="NAME.key",
     help="CURVE: the capture node's public key (--connect's server).",
 )
+@_rig_options
 def online(
     model_path,
     int8_path,
@@ -201,15 +254,21 @@ def online(
     curve_secret,
     curve_clients,
     curve_server_key,
+    rig,
+    rig_filter,
+    vertex_filter,
 ):
-    """Solve the newest frame as it arrives and publish vertex frames; answer describe/stats/ping."""
+    """Solve the newest frame as it arrives and publish vertex frames (and rig weights); answer describe/stats/ping."""
     setup_logging("solver", log_level, log_json)
+    parse_weight_filter(rig_filter), parse_vertex_filter(vertex_filter)  # refuse a bad setting before the model loads
     try:
         encoding_list = parse_encodings(encodings)
     except ValueError as error:
         raise click.BadParameter(str(error), param_hint="--encodings") from None
     server_curve, frames_curve = _curve_configs(curve_secret, curve_clients, curve_server_key, connect_bind)
-    model = _open_model(model_path, int8_path, precision, provider, threads, spin, expect_topology)
+    model = _open_model(
+        model_path, int8_path, precision, provider, threads, spin, expect_topology, [max_batch if lossless else 1]
+    )
     config = OnlineConfig(
         frames=connect,
         publish=publish,
@@ -222,6 +281,9 @@ def online(
         max_batch=max_batch,
         server_curve=server_curve,
         frames_curve=frames_curve,
+        rig=rig,
+        rig_filter=rig_filter,
+        vertex_filter=vertex_filter,
     )
     node = OnlineSolver(model, config)
     stop = threading.Event()
@@ -259,7 +321,9 @@ def online(
 @click.option(
     "--formats",
     default="pc2,npy",
-    help="Comma-separated outputs: pc2, npy, obj (OBJ sequence), usd (.usdc mesh cache; usd-core).",
+    help="Comma-separated outputs: pc2, npy, obj (OBJ sequence), usd (.usdc mesh cache, with the rig's blend "
+    "shapes when the model has one; usd-core), weights-csv (the rig's weights as a Live Link Face take CSV, "
+    "plus NAME_rig.csv under the rig's own names when they are not ARKit's).",
 )
 @click.option(
     "--overwrite",
@@ -275,6 +339,7 @@ def online(
     "(default: the model card's crop).",
 )
 @click.option("--progress/--no-progress", default=True, help="Show a progress bar per input.")
+@_rig_options
 def batch(
     model_path,
     int8_path,
@@ -292,9 +357,14 @@ def batch(
     overwrite,
     crop,
     progress,
+    rig,
+    rig_filter,
+    vertex_filter,
 ):
     """Solve every frame of videos, image sequences or recorded takes, in order, into point caches."""
     setup_logging("solver", log_level, log_json)
+    parse_weight_filter(rig_filter)
+    parse_vertex_filter(vertex_filter)
     try:
         format_list = parse_formats(formats)
     except ValueError as error:
@@ -305,7 +375,9 @@ def batch(
             crop_rect = Crop.parse(crop).as_tuple()
         except PreprocessError as error:
             raise click.BadParameter(str(error), param_hint="--crop") from None
-    model = _open_model(model_path, int8_path, precision, provider, threads, spin, expect_topology)
+    model = _open_model(
+        model_path, int8_path, precision, provider, threads, spin, expect_topology, [batch_size or AUTO_BATCH]
+    )
     results = solve_inputs(
         model,
         [Path(p) for p in inputs],
@@ -315,6 +387,9 @@ def batch(
         overwrite=overwrite,
         crop=crop_rect,
         progress=progress,
+        rig=rig,
+        rig_filter=rig_filter,
+        vertex_filter=vertex_filter,
     )
     for result in results:
         click.echo(f"{result.source}: {result.frames} frames -> {', '.join(str(p) for p in result.outputs)}")

@@ -44,6 +44,7 @@ LAZY_OWN = {
     ("bench/solver.py", "trainer.training.export"): "torch",
     ("bench/solver.py", "trainer.training.networks"): "torch",
     ("bench/solver.py", "trainer.training.quantize"): "torch",
+    ("bench/rig.py", "trainer.training.export"): "torch",
 }
 
 

@@ -12,6 +12,7 @@ from tqdm import tqdm
 
 from common.errors import FacecapError
 from trainer.actordir import load_actor
+from trainer.actordir.actor import count_frames_to_decode
 from trainer.training.dataset import FrameSet, load_split
 from trainer.training.networks import ConvFaceNet
 from trainer.training.options import TrainOptions
@@ -22,8 +23,13 @@ class FitError(FacecapError, RuntimeError):
 
 
 def open_actor(actor_dir):
-    """load_actor with its full problem list (ActorDirError) before any training work starts."""
-    return load_actor(actor_dir)
+    """load_actor with its full problem list (ActorDirError) before any training work starts.
+
+    The same checks as `trainer check` (every frame decoded, checksums compared): fit refuses what check refuses.
+    """
+    total = count_frames_to_decode(actor_dir)
+    with tqdm(total=total, desc="checking frames", unit="frame", disable=total == 0, dynamic_ncols=True) as bar:
+        return load_actor(actor_dir, decode="all", progress=bar.update)
 
 
 def load_data(actor, actor_dir, options: TrainOptions) -> tuple[FrameSet, FrameSet]:

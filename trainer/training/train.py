@@ -25,7 +25,8 @@ import torch
 from tqdm import tqdm
 
 from common.atomic import atomic_write
-from common.errors import FacecapError
+from common.errors import FacecapError, OutputConflict
+from common.ownership import OutputLock, OutputRecord, claim_output, existing_record, input_identity
 from trainer.training.augment import AugmentRanges
 from trainer.training.data import (
     FitError,
@@ -117,17 +118,39 @@ def fit(actor_dir=None, options: TrainOptions | None = None, resume=None, quiet:
     elif options is None or actor_dir is None:
         raise FitError("fit needs an actor_dir and options (or resume=run_dir)")
     actor = open_actor(actor_dir)  # raises ActorDirError with every problem before anything is written
+    device = pick_device(options.device)
+    train, val = load_data(actor, actor_dir, options)  # every frame read before a run folder exists
     if not resume:
         run_dir = new_run_dir(options.runs_dir, actor.name, options.preset)
         write_options(run_dir, options, Path(actor_dir).resolve())
+    with OutputLock(run_dir, "trainer fit"):  # one fit (or resume) of a run folder at a time
+        claim_run(run_dir, actor, actor_dir, options)
+        return _fit_locked(run_dir, actor, options, resume, quiet, device, (train, val))
+
+
+def claim_run(run_dir: Path, actor, actor_dir, options: TrainOptions) -> None:
+    """A run trains on one actor's data: a resume with another actor_dir, or the same one changed since (shots
+    added, replaced), would mix two data sets in one network, so it is refused naming both."""
+    record = OutputRecord("trainer fit", actor=actor.name, input_digest=input_identity(actor_dir))
+    earlier = existing_record(run_dir, "run")
+    if earlier is not None and record.differences(earlier):
+        raise OutputConflict(
+            f"{run_dir}: this run trained on {earlier.describe()}; {actor_dir} is {record.describe()} (they differ "
+            f"in {'; '.join(record.differences(earlier))}); a resume must use the same data: start a new run "
+            f"with `trainer fit {actor_dir}`"
+        )
+    if earlier is None:  # a new run, or one made before runs recorded their data
+        claim_output(run_dir, "run", record).begin()
+
+
+def _fit_locked(run_dir: Path, actor, options: TrainOptions, resume, quiet: bool, device, data):
+    train, val = data
     log = RunLog(run_dir, quiet=quiet)
-    device = pick_device(options.device)
     configure_torch(options, device)
     log(
         f"{'resuming' if resume else 'starting'} run {run_dir} on {device} ({torch.get_num_threads()} threads): "
         f"actor {actor.name}, preset {options.preset}"
     )
-    train, val = load_data(actor, actor_dir, options)
     log(
         f"{len(train)} training frames ({len(actor.train_shots)} shots), {len(val)} validation frames "
         f"({len(actor.val_shots)} shots), input {options.input_hw[0]}x{options.input_hw[1]}"
