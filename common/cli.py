@@ -34,7 +34,7 @@ class _Reported(click.ClickException):
 
     def __init__(self, message: str, exit_code: int):
         super().__init__(message)
-        self.exit_code = int(exit_code)
+        self.exit_code = int(exit_code)  # type: ignore[misc]  # click reads it per instance; its stubs say ClassVar
 
 
 def _invoke_reporting(invoke, ctx: click.Context, interrupted: str | None):
@@ -63,8 +63,10 @@ def _invoke_reporting(invoke, ctx: click.Context, interrupted: str | None):
 class Command(click.Command):
     """A facecap command: CONTEXT settings, errors reported as above; `interrupted=` says what Ctrl-C keeps."""
 
-    def __init__(self, *args, interrupted: str | None = None, context_settings: dict | None = None, **kwargs):
-        super().__init__(*args, context_settings={**CONTEXT, **(context_settings or {})}, **kwargs)
+    def __init__(
+        self, name: str | None, *, interrupted: str | None = None, context_settings: dict | None = None, **kwargs
+    ):
+        super().__init__(name, context_settings={**CONTEXT, **(context_settings or {})}, **kwargs)
         self.interrupted = interrupted
 
     def invoke(self, ctx: click.Context):
@@ -76,8 +78,10 @@ class Group(click.Group):
 
     command_class = Command
 
-    def __init__(self, *args, interrupted: str | None = None, context_settings: dict | None = None, **kwargs):
-        super().__init__(*args, context_settings={**CONTEXT, **(context_settings or {})}, **kwargs)
+    def __init__(
+        self, name: str | None, *, interrupted: str | None = None, context_settings: dict | None = None, **kwargs
+    ):
+        super().__init__(name, context_settings={**CONTEXT, **(context_settings or {})}, **kwargs)
         self.interrupted = interrupted
 
     def invoke(self, ctx: click.Context):

@@ -132,7 +132,7 @@ def _apply(ctx: click.Context, path: Path, top: dict, tables: dict, skip: set, e
     command = ctx.command
     own_names = {n for n in (ctx.info_name, command.name) if n}
     is_group = isinstance(command, click.Group)
-    subcommands = set(command.list_commands(ctx)) if is_group else set()
+    subcommands = set(command.list_commands(ctx)) if isinstance(command, click.Group) else set()
     option_keys = set(spellings(command))
     extra_tables = {k for k in tables if _normal(k) in extra_keys}
     allowed = table_names(ctx)

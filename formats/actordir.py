@@ -16,6 +16,7 @@ import tomllib
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import cast
 
 from common.atomic import PARTIAL_SUFFIX
 from common.errors import FacecapError
@@ -346,9 +347,11 @@ def read_actor_files(path) -> ActorFiles:
                 shot=toml.name,
             )
         elif toml.ok and meta is not None:
-            shots.append(ShotFiles(toml.name, toml.kind, toml.split, shot_dir, frames[0], meta["fps"] or 0.0))
+            kind, split = cast(str, toml.kind), cast(str, toml.split)  # set whenever toml.ok
+            shots.append(ShotFiles(toml.name, kind, split, shot_dir, frames[0], meta["fps"] or 0.0))
     if meta is not None and not shot_dirs(root):
         report(f"{SHOTS_DIR}/", "no shots", "no_shots")
     if problems:
         raise ActorLayoutError(root, problems)
+    meta = cast(dict, meta)  # an unreadable actor.toml is a problem, raised above
     return ActorFiles(root, meta["name"], meta["fps"], meta["source_size"], meta["crop"], shots)

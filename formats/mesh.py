@@ -14,6 +14,7 @@ import shutil
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any, cast
 
 import numpy as np
 
@@ -114,10 +115,11 @@ def write_obj(path, mesh: Mesh, header: str = "facecap template mesh (positions 
             _obj_text(mesh.vertices, mesh, f"{header}\n{mesh.vertex_count} vertices, {len(mesh.triangles)} triangles")
         )
     sidecar = sidecar_path(path)
-    if mesh.regions or not mesh.mask.all():
-        data = {"format": SIDECAR_FORMAT, "vertex_count": mesh.vertex_count}
-        if not mesh.mask.all():
-            data["animated"] = {"vertices": np.flatnonzero(mesh.mask).tolist()}
+    mask = cast(np.ndarray, mesh.mask)  # Mesh.__post_init__ fills it
+    if mesh.regions or not mask.all():
+        data: dict[str, Any] = {"format": SIDECAR_FORMAT, "vertex_count": mesh.vertex_count}
+        if not mask.all():
+            data["animated"] = {"vertices": np.flatnonzero(mask).tolist()}
         if mesh.regions:
             data["regions"] = {name: idx.tolist() for name, idx in mesh.regions.items()}
         write_toml(sidecar, data, f"facecap sidecar for {path.name}: 0-based vertex indices (see trainer/ACTOR_DIR.md)")
@@ -184,7 +186,7 @@ def read_obj(path, with_sidecar: bool = True) -> Mesh:
     """Read an OBJ (triangles, quads or n-gons, fan-triangulated) and its mesh.toml sidecar if present."""
     path = Path(path)
     vertices, triangles, uv, uv_triangles = _parse_obj(path)
-    if uv is not None:
+    if uv is not None and uv_triangles is not None:  # _parse_obj gives both or neither
         # Collapse to per-vertex UVs when every vertex has exactly one UV (no seams): the common case.
         per_vertex = np.full(len(vertices), -1, dtype=np.int64)
         per_vertex[triangles.reshape(-1)] = uv_triangles.reshape(-1)

@@ -19,6 +19,7 @@ import math
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
+from typing import cast
 
 import numpy as np
 
@@ -112,7 +113,9 @@ def _read_target_entries(file: str, data: dict, report) -> list[tuple[RigTarget,
     if len(entries) > MAX_TARGETS:
         report(file, f"at most {MAX_TARGETS} targets, got {len(entries)}", "rig_field", field_name="target")
         return None
-    out, seen, curves = [], {}, {}
+    out: list = []
+    seen: dict = {}
+    curves: dict = {}
     for index, entry in enumerate(entries):
         field = f"target[{index}]"
         name = entry.get("name")
@@ -288,7 +291,7 @@ def load_rig(actor_dir, rest: np.ndarray, triangles: np.ndarray | None = None) -
         report(f"{RIG_DIR}/{RIG_TOML}", "missing file: this actor_dir has no rig", "missing_file")
     if problems:
         raise RigError(actor_dir, problems)
-    return rig
+    return cast(ActorRig, rig)  # no rig is a problem, raised above
 
 
 def rig_toml(actor_rig: ActorRig) -> dict:

@@ -70,7 +70,7 @@ def _check(rig: Rig, weights: np.ndarray, timecodes) -> np.ndarray:
 def write_livelink_csv(path, rig: Rig, weights: np.ndarray, timecodes) -> None:
     weights = _check(rig, weights, timecodes)
     values = arkit_values(rig, weights)  # (T, 61)
-    rows = [livelink_columns()]
+    rows: list[list] = [livelink_columns()]
     for tc, row in zip(timecodes, values, strict=True):
         rows.append([csv_timecode(tc), VALUE_COUNT, *(f"{v:.6g}" for v in row)])
     _write(path, rows)

@@ -11,7 +11,7 @@ import numpy as np
 from protocol.errors import ProtocolError
 
 # Wire dtype name -> numpy little-endian dtype. Closed list: a reader rejects anything else.
-WIRE_DTYPES = {
+WIRE_DTYPES: dict[str, np.dtype] = {
     "u8": np.dtype("u1"),
     "u16": np.dtype("<u2"),
     "u32": np.dtype("<u4"),

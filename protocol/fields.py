@@ -8,6 +8,7 @@ another type (an int is accepted where a float is due, never the reverse).
 
 import math
 import re
+from typing import Literal, overload
 
 from protocol.errors import ProtocolError
 
@@ -53,6 +54,10 @@ def read_float(obj, key, path, *, optional=False, default=None) -> float | None:
     return None if value is None else float(value)
 
 
+@overload
+def read_str(obj, key, path, *, optional: Literal[False] = False, max_bytes: int | None = None) -> str: ...
+@overload
+def read_str(obj, key, path, *, optional: bool, max_bytes: int | None = None) -> str | None: ...
 def read_str(obj, key, path, *, optional=False, max_bytes: int | None = None) -> str | None:
     value = get(obj, key, path, str, optional=optional)
     if value is not None and max_bytes is not None and len(value.encode("utf-8")) > max_bytes:

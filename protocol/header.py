@@ -6,6 +6,7 @@ and never depend on the order. It must never read a clock: callers stamp headers
 """
 
 from dataclasses import dataclass
+from typing import Any
 
 import msgpack
 
@@ -28,7 +29,7 @@ class Header:
 
 
 def header_to_wire(h: Header) -> dict:
-    wire = {} if h.subject is None else {"subj": check_token(h.subject, "hdr.subj")}
+    wire: dict[str, Any] = {} if h.subject is None else {"subj": check_token(h.subject, "hdr.subj")}
     wire.update(
         {
             "ver": list(h.version),

@@ -11,8 +11,9 @@ Decoding never trusts a declared size before checking it and raises only Protoco
 
 import dataclasses
 import functools
+from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import ClassVar
+from typing import Any, ClassVar
 
 import msgpack
 import numpy as np
@@ -166,7 +167,8 @@ class DescribeReply:
         """A copy leaving out the named heavy parts (unknown names ignored), their dtype and shape kept in `parts`."""
         dropped = [n for n in HEAVY_PARTS if n in set(names)]
         parts = {n: self.part_info(n) for n in HEAVY_PARTS}
-        return dataclasses.replace(self, **dict.fromkeys(dropped), parts=parts)
+        omitted: dict[str, Any] = dict.fromkeys(dropped)
+        return dataclasses.replace(self, **omitted, parts=parts)
 
     def with_part(self, name: str, data: bytes) -> "DescribeReply":
         """A copy with an omitted part filled from its fetched bytes."""
@@ -174,7 +176,8 @@ class DescribeReply:
         if len(data) != info.nbytes:
             raise ProtocolError(f"body.{name}", f"expected {info.nbytes} bytes for {list(info.shape)}, got {len(data)}")
         array = np.frombuffer(bytes(data), dtype=WIRE_DTYPES[info.dtype]).reshape(info.shape)
-        return dataclasses.replace(self, **{name: array})
+        part: dict[str, Any] = {name: array}
+        return dataclasses.replace(self, **part)
 
 
 @dataclass
@@ -231,7 +234,7 @@ def topic_of(message: Message) -> str:
 
 def _describe_to_wire(m: DescribeReply) -> dict:
     v11 = tuple(m.header.version) >= (1, 1)
-    body = {"model": m.model_id, "topo": check_hash16(m.topology_hash, "body.topo"), "units": m.units}
+    body: dict[str, Any] = {"model": m.model_id, "topo": check_hash16(m.topology_hash, "body.topo"), "units": m.units}
     for name in HEAVY_PARTS:
         array = getattr(m, name)
         if array is not None:
@@ -460,7 +463,7 @@ def _request_body(kind, header, b) -> Request:
     return Request(header, kind, tuple(omit))
 
 
-_BODIES = {
+_BODIES: dict[str, Callable[[Header, dict], Message]] = {
     "frame": lambda h, b: _frame_body(Frame, h, b),
     "preview": lambda h, b: _frame_body(Preview, h, b),
     **{f"verts/{e}": functools.partial(_verts_body, e) for e in VERTEX_ENCODINGS},
@@ -480,12 +483,17 @@ _BODIES = {
 TOPICS = tuple(_BODIES)
 
 
+def _note(seen: set, key) -> bool:
+    seen.add(key)
+    return False
+
+
 def _strict_map(pairs: list) -> dict:
     """msgpack object_pairs_hook: a repeated key or a key that is not a str makes the message malformed."""
     result = dict(pairs)
     if len(result) != len(pairs):
-        seen = set()
-        repeated = next(key for key, _ in pairs if key in seen or seen.add(key))
+        seen: set = set()
+        repeated = next(key for key, _ in pairs if key in seen or _note(seen, key))
         raise ProtocolError("message", f"a map repeats the key {repeated!r}")
     for key in result:
         if type(key) is not str:

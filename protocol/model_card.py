@@ -9,6 +9,7 @@ writes it, the solver reads it, neither imports the other. Arrays are stored as 
 import base64
 import json
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -112,8 +113,8 @@ class ModelCard:
                 f"{source}: model format version {version}; this solver reads version "
                 f"{FORMAT_VERSION} (re-export the run with this release's `trainer export`)"
             )
-        arrays = {name: _array_from_json(need(name), source, PREFIX + name) for name in cls._ARRAYS}
-        floats = {}
+        arrays: dict[str, Any] = {name: _array_from_json(need(name), source, PREFIX + name) for name in cls._ARRAYS}
+        floats: dict[str, Any] = {}
         for name in cls._FLOATS:
             try:
                 floats[name] = float(need(name))

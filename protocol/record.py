@@ -8,7 +8,7 @@ takes is the capture node's job and never happens here.
 """
 
 from dataclasses import dataclass
-from typing import ClassVar
+from typing import ClassVar, cast
 
 from protocol.errors import ProtocolError
 from protocol.fields import check_token, get, read_bool, read_float, read_int, read_str
@@ -117,7 +117,7 @@ def circle_from_wire(header: Header, b: dict) -> RecordCircle:
     return RecordCircle(
         header,
         check_token(get(b, "slate", "body", str), "body.slate"),
-        _take(b, "body", optional=False),
+        cast(int, _take(b, "body", optional=False)),  # not optional: read_int raises when it is missing
         read_bool(b, "circled", "body", optional=True, default=True),
     )
 

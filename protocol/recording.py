@@ -22,6 +22,7 @@ import zlib
 from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
+from typing import BinaryIO, cast
 
 import click
 from tqdm import tqdm
@@ -126,7 +127,7 @@ class RecordingReader:
 
     def _scan(self) -> _Scan:
         *_, scan = _records(self.path, scan_only=True)
-        return scan
+        return cast(_Scan, scan)  # scan_only: every item before the last is a Record, the last the _Scan
 
     def __len__(self) -> int:
         return self.record_count
@@ -145,7 +146,8 @@ class RecordingReader:
                 raise RecordingError(f"{self.path}: record at byte {record.offset}: {error}") from None
 
     def duration_s(self) -> float:
-        first = last = None
+        first: int | None = None
+        last = 0
         for record in self:
             first = record.t_recv_ns if first is None else first
             last = record.t_recv_ns
@@ -160,8 +162,9 @@ class RecordingWriter:
         self.fsync_interval_s = fsync_interval_s
         self.torn_tail_bytes = 0
         self._unsynced_ends: list[int] = []  # ends of records written since the last flush, not yet known on disk
+        self._file: BinaryIO
         if self.path.exists() and self.path.stat().st_size > 0:
-            *_, scan = _records(self.path, scan_only=True)
+            scan = self._scan_existing()
             self.records = scan.records
             self.torn_tail_bytes = scan.torn_bytes
             self._file = self.path.open("r+b")
@@ -174,8 +177,12 @@ class RecordingWriter:
             self._file.write(FILE_HEADER.pack(MAGIC, FORMAT_VERSION, 0, 0))
             self._sync()
         self._last_sync_s = time.monotonic()
-        self._synced = (self.records, self._file.tell())  # (records, end offset) known to be on disk
+        self._synced: tuple[int, int] = (self.records, self._file.tell())  # (records, end offset) known to be on disk
         self.error: RecordingWriteError | None = None
+
+    def _scan_existing(self) -> "_Scan":
+        *_, scan = _records(self.path, scan_only=True)
+        return cast(_Scan, scan)
 
     def append(self, data: bytes, t_recv_ns: int) -> None:
         """Write one record (the message must decode: use protocol.decode first, as record() does).

@@ -120,7 +120,8 @@ def check_rig(rig: Rig, path: str) -> None:
     where = f"{path}.targets"
     if not 1 <= len(targets) <= MAX_TARGETS:
         raise ProtocolError(where, f"expected 1 to {MAX_TARGETS} targets, got {len(targets)}")
-    seen, curves = {}, {}
+    seen: dict = {}
+    curves: dict = {}
     for index, target in enumerate(targets):
         name = target.name
         if not isinstance(name, str) or not name or len(name.encode("utf-8")) > MAX_NAME_BYTES:

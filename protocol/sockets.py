@@ -27,6 +27,7 @@ import threading
 import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
+from typing import cast
 
 import zmq
 
@@ -98,7 +99,7 @@ class EndpointError(FacecapError, OSError):
 
 
 def _socket(
-    kind: int, endpoint: str, bind: bool, curve, context, options: dict, subscribe: list[bytes] = ()
+    kind: int, endpoint: str, bind: bool, curve, context, options: dict, subscribe: Iterable[bytes] = ()
 ) -> tuple[zmq.Socket, str]:
     context = context or zmq.Context.instance()
     sock = context.socket(kind)
@@ -369,8 +370,8 @@ class Subscriber(_Receiving):
     A binding latest-only subscriber takes exactly one data topic and no heartbeats (two sockets
     cannot bind one endpoint), so its staleness follows data alone.
     latest_only=False: one socket keeping up to `rcvhwm` messages (LOSSLESS_RCVHWM by default, 0 =
-    unbounded as in ZeroMQ), for
-    a recorder; lossless only while the reader keeps up and the publisher's queue (PUBLISH_HWM) holds.
+    unbounded as in ZeroMQ), for a recorder; lossless only while the reader keeps up and the publisher's
+    queue (PUBLISH_HWM) holds.
     `subject`: only that subject's messages. With topics given the socket filters by subject_prefix
     (messages from 1.0 senders, which name no subject, then never arrive); with topics=None it takes
     everything and drops other subjects after decoding (counted in stats.other_subjects).
@@ -404,7 +405,7 @@ class Subscriber(_Receiving):
         def prefix(topic):
             return topic_prefix(topic) if subject is None else subject_prefix(topic, subject)
 
-        if self.topics is None:
+        if self.topics is None or data_topics is None:
             groups = [[b""]]
         elif latest_only and bind:
             groups = [[prefix(data_topics[0])]]  # no heartbeat socket: staleness then follows data only
@@ -458,7 +459,7 @@ class Pusher(_Closing):
             )
         self.sent += 1  # counted before it leaves, as in Publisher.send_bytes
         try:
-            self._sock.send(data, copy=_copy(data))
+            self._sock.send(data, copy=_copy(data))  # type: ignore[call-overload]  # pyzmq's stubs want a literal
         except BaseException:
             self.sent -= 1
             raise
@@ -513,7 +514,7 @@ class ControlServer(_Closing):
 
     def __init__(
         self,
-        handler: Callable[[Request], Message | None],
+        handler: Callable[[Message], Message | None],
         endpoint: str = CONTROL_ENDPOINT,
         bind: bool = True,
         curve: CurveServer | None = None,
@@ -586,7 +587,7 @@ class ControlServer(_Closing):
         return reply
 
     def _describe_part(self, request: DescribePartRequest) -> Message:
-        describe = self.handler(Request(request.header, "describe"))
+        describe = cast(DescribeReply | None, self.handler(Request(request.header, "describe")))
         if describe is None:
             return self._bad("unknown-request", f"describe is not supported by this {self.node}")
         if request.name not in HEAVY_PARTS:
@@ -711,7 +712,7 @@ class ControlClient(_Closing):
         if isinstance(reply, ErrorReply):
             raise RemoteError(reply)
         if not isinstance(reply, reply_type):
-            asked = request if isinstance(request, str) else request.kind
+            asked = request if isinstance(request, str) else cast(Request, request).kind
             raise ProtocolError(
                 "topic", f"expected a {reply_type.TOPIC!r} reply to req.{asked}, got {topic_of(reply)!r}"
             )
@@ -736,7 +737,7 @@ class ControlClient(_Closing):
                         whole = whole.with_part(name, self._fetch_part(whole, name, chunk_bytes))
             except _ModelChanged:
                 continue  # the solver loaded another model meanwhile: start over with its describe
-            return decode(encode(whole))
+            return cast(DescribeReply, decode(encode(whole)))
         raise ControlTimeout(f"{self.target}: the model changed during {DESCRIBE_ATTEMPTS} describes in a row")
 
     def _fetch_part(self, describe: DescribeReply, name: str, chunk_bytes: int) -> bytes:

@@ -237,7 +237,7 @@ def valid_vectors() -> list[tuple[str, str, object]]:
 
 
 def _nested(levels: int):
-    value = 0
+    value: object = 0
     for _ in range(levels):
         value = [value]
     return value
@@ -646,6 +646,7 @@ def invalid_vectors() -> list[tuple[str, str, bytes, str]]:
 def pca_pair() -> tuple[str, str, np.ndarray]:
     """(describe vector, frame vector, vertices): mean + coeffs . basis accumulated in double, rounded once."""
     describe = describe_v11()
+    assert describe.mean is not None and describe.basis is not None  # describe_v11 carries every part
     exact = describe.mean.astype(np.float64)
     for c, row in zip(PCA_COEFFS.astype(np.float64), describe.basis.astype(np.float64), strict=True):
         exact = exact + c * row  # k in order, each product exact in double, rounded to float once at the end
