@@ -157,7 +157,9 @@ def main(argv: list[str]) -> int:
         log("\n2. online node (quick network), latest-only, batch 1: frames/s with rig/weights against without")
         runs = {}
         for rig_on in (False, True, False, True):
-            result = online_node_fps(quick_path, None, args.seconds, rounds=3, overrides={"rig": rig_on})
+            result = online_node_fps(
+                SolverModel(quick_path, provider="cpu"), args.seconds, rounds=3, overrides={"rig": rig_on}
+            )
             runs.setdefault(rig_on, []).append(result["node"]["fps_best"])
         with_rig, without = max(runs[True]), max(runs[False])
         log(

@@ -9,6 +9,7 @@ facecap livelink --to 127.0.0.1:11111 --subject anna   # rig/weights as Live Lin
 This module only parses options and wires the parts together (the launcher's sequencing included).
 """
 
+import json
 import logging
 import sys
 import time
@@ -26,6 +27,7 @@ from facecap.demo import demo as run_demo
 from facecap.livelink import DEFAULT_PORT, parse_target, stream_livelink
 from facecap.processes import Node, check_options, config_argv, stop_all
 from facecap.recorder import record_stream
+from facecap.shoot import ROLE_ORDER, plan
 from protocol.curve import CurveClient, generate_keypair
 from protocol.sockets import CONTROL_ENDPOINT, VERTS_ENDPOINT
 
@@ -105,7 +107,7 @@ def run(shoot: Path, roles: tuple[str, ...], logs: Path, log_level: str, log_jso
         raise click.BadParameter(
             f"{shoot}: unknown section(s) {unknown}; expected {sorted(ROLES)} and [shoot]", param_hint="SHOOT.toml"
         )
-    chosen = roles or tuple(r for r in ("solver", "recorder", "viewer", "capture") if r in cfg)
+    chosen = roles or tuple(r for r in ROLE_ORDER if r in cfg)
     if not chosen:  # nothing to start: without this the watch loop below waits on no node for ever
         raise click.BadParameter(
             f"{shoot}: no node to start; expected one or more sections of {sorted(ROLES)} "
@@ -115,20 +117,21 @@ def run(shoot: Path, roles: tuple[str, ...], logs: Path, log_level: str, log_jso
     missing = [r for r in chosen if r not in cfg]
     if missing:
         raise click.BadParameter(f"{shoot}: no [{missing[0]}] section for --role {missing[0]}", param_hint="--role")
-    order = [r for r in ("solver", "recorder", "viewer", "capture") if r in chosen]
-    for role in order:  # every table checked before the first node starts
-        check_options(ROLES[role], cfg[role], f"{shoot}: [{role}] ")
+    planned = plan(shoot, cfg, chosen)
+    for item in planned:  # every table checked before the first node starts
+        check_options(ROLES[item.role], item.table, f"{shoot}: [{item.name.replace('-', '.', 1)}] ")
     nodes = []
     try:
-        for i, role in enumerate(order):
-            argv = config_argv(ROLES[role], cfg[role], logs / f"{role}.toml", f"{shoot}: [{role}] ")
-            nodes.append(Node(role, argv, logs / f"{role}.log").start())
-            log.info("started %s: %s  (log %s)", role, " ".join(argv), logs / f"{role}.log")
-            if role in ANNOUNCES_READY and i + 1 < len(order):
-                # The next role depends on this one: capture must not send frames before the solver
+        for i, item in enumerate(planned):
+            where = f"{shoot}: [{item.name.replace('-', '.', 1)}] "
+            argv = config_argv(ROLES[item.role], item.table, logs / f"{item.name}.toml", where)
+            nodes.append(Node(item.name, argv, logs / f"{item.name}.log").start())
+            log.info("started %s: %s  (log %s)", item.name, " ".join(argv), logs / f"{item.name}.log")
+            if item.role in ANNOUNCES_READY and i + 1 < len(planned):
+                # The next node depends on this one: capture must not send frames before the solver
                 # serves and the recorder's subscription has reached it, or the first frames are lost.
                 ready = nodes[-1].wait_ready(READY_TIMEOUT_S)
-                log.info("%s ready: %s", role, " ".join(f"{k}={v}" for k, v in ready.items()))
+                log.info("%s ready: %s", item.name, " ".join(f"{k}={v}" for k, v in ready.items()))
         while all(n.running for n in nodes):
             time.sleep(0.5)
         ended = [n for n in nodes if not n.running]
@@ -182,6 +185,11 @@ def keys(directory: Path, roles: tuple[str, ...]):
 )
 @click.option("--frames", type=click.IntRange(min=1), default=None, help="Stop after N frames.")
 @click.option(
+    "--subject",
+    default=None,
+    help="Record only this actor's frames (hdr.subj), when one stream carries several subjects.",
+)
+@click.option(
     "--idle-stop-s",
     type=click.FloatRange(min=0.1),
     default=None,
@@ -212,6 +220,7 @@ def record(
     encoding,
     timeout_s,
     frames,
+    subject,
     idle_stop_s,
     curve_secret,
     curve_server_key,
@@ -240,6 +249,7 @@ def record(
             describe_timeout_s=timeout_s,
             curve=curve,
             progress=bar,
+            subject=subject,
             overwrite=overwrite,
             append=append,
             on_ready=lambda: announce_ready(log, connect=connect),
@@ -308,6 +318,34 @@ def livelink(
         f"sent {result.packets} Live Link Face packets for subject {result.subject} (device {result.device_id}); "
         f"curves sent as 0: {', '.join(result.missing) or 'none'}"
     )
+
+
+@main.command("livelink-demo", cls=Command, context_settings=CONTEXT)
+@click.option(
+    "--workdir",
+    type=click.Path(file_okay=False, path_type=Path),
+    default=Path("out/livelink-demo"),
+    help="Where the actor, run, capture and take go (reused when the options match).",
+)
+@click.option("--minutes", type=click.FloatRange(min=0.05), default=0.5, help="Synthetic actor length.")
+@click.option("--preset", default="tiny", help="Training preset of the demo's model (trainer/presets).")
+@click.option("--subject", default="facecap-demo", help="Live Link subject name.")
+@click.option("--base-port", type=click.IntRange(1024, 65000), default=5650, help="First of the local TCP ports.")
+@log_options
+@config_option()
+def livelink_demo(workdir, minutes, preset, subject, base_port, log_level, log_json):
+    """rig/weights from the live chain as Live Link Face packets: a capture decoded by pylivelinkface, plus the
+    take's weights CSVs and USD."""
+    from facecap.livelink_demo import demo_options
+    from facecap.livelink_demo import livelink_demo as run
+
+    setup_logging("livelink-demo", log_level, log_json)
+    summary = run(
+        demo_options(workdir=workdir, minutes=minutes, preset=preset, width=300, height=400, base_port=base_port,
+                     int8=False),
+        subject,
+    )  # fmt: skip
+    click.echo(json.dumps(summary, indent=2))
 
 
 if __name__ == "__main__":
