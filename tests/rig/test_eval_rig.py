@@ -4,7 +4,10 @@ import json
 
 import numpy as np
 
+from trainer.training.evaluate import evaluate_run
+from trainer.training.export import export_run
 from trainer.training.options import load_options
+from trainer.training.runs import RunLog
 from trainer.training.train import fit
 
 
@@ -12,6 +15,9 @@ def test_a_fit_on_the_synthetic_actor_reports_the_rig_figures(rig_actor_dir, tmp
     options = load_options("tiny", None, {"runs_dir": str(tmp_path / "runs"), "cache_dir": str(tmp_path / "c"),
                                           "epochs": 2})  # fmt: skip
     run = fit(rig_actor_dir, options, quiet=True)
+    log = RunLog(run, quiet=True)
+    export_run(run, rig_actor_dir, log=log)  # the steps `trainer fit` runs after training
+    evaluate_run(run, rig_actor_dir, log=log)
     figures = json.loads((run / "eval.json").read_text())
     rig = figures["rig"]
     assert rig["targets"] == 21

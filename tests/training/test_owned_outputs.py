@@ -15,7 +15,10 @@ from common.names import MAX_NAME_BYTES
 from formats.mesh import read_obj
 from formats.pointcache import write_pc2
 from trainer.cli import main as trainer
+from trainer.training.evaluate import evaluate_run
+from trainer.training.export import export_run
 from trainer.training.options import load_options
+from trainer.training.runs import RunLog
 from trainer.training.train import fit
 from viewer.cli import main as viewer
 
@@ -35,7 +38,11 @@ def renamed_copy(actor_dir, target, name):
 
 @pytest.fixture(scope="module")
 def run(small_actor, tmp_path_factory):
-    return fit(small_actor, _options(tmp_path_factory.mktemp("owned"), epochs=2), quiet=True)
+    run_dir = fit(small_actor, _options(tmp_path_factory.mktemp("owned"), epochs=2), quiet=True)
+    log = RunLog(run_dir, quiet=True)
+    export_run(run_dir, small_actor, log=log)  # the steps `trainer fit` runs after training
+    evaluate_run(run_dir, small_actor, log=log)
+    return run_dir
 
 
 def test_eval_of_another_actor_never_replaces_the_runs_report(run, small_actor, tmp_path):
@@ -65,7 +72,7 @@ def test_eval_of_another_actor_never_replaces_the_runs_report(run, small_actor, 
 def test_resume_with_another_actors_data_is_refused(run, small_actor, tmp_path):
     other = renamed_copy(small_actor, tmp_path / "other", "otheractor")
     with pytest.raises(OutputConflict) as error:
-        fit(other, resume=run, quiet=True, evaluate_after=False)
+        fit(other, resume=run, quiet=True)
     message = str(error.value)
     assert "actor 'testactor'" in message and "actor 'otheractor'" in message and "start a new run" in message
 
@@ -102,7 +109,7 @@ def test_actor_names_never_escape_or_overflow_file_names(small_actor, tmp_path, 
     checked = CliRunner().invoke(trainer, ["check", str(actor)])
     assert checked.exit_code == 0 and "is not usable as a file name as it is" in checked.output, checked.output
     options = _options(tmp_path / "work", epochs=1, max_train_frames=8, max_val_frames=8)
-    run_dir = fit(actor, options, quiet=True, evaluate_after=False)
+    run_dir = fit(actor, options, quiet=True)
     assert run_dir.parent == tmp_path / "work" / "runs"
     assert len(run_dir.name.encode()) <= MAX_NAME_BYTES + 20
     cached = list((tmp_path / "work" / "cache").iterdir())

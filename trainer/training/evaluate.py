@@ -21,9 +21,9 @@ from common.ownership import FileRecord, OutputRecord, claim_output, input_ident
 from formats.model_file import read_card
 from protocol.model_card import ModelCard
 from trainer.training import metrics, plots, rig_eval
+from trainer.training.data import load_data, open_actor
 from trainer.training.dataset import subsample_indices
 from trainer.training.runs import RunError, read_metrics, read_options, write_json
-from trainer.training.train import load_data, open_actor
 
 
 def open_session(model_path) -> ort.InferenceSession:
