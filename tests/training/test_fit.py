@@ -109,7 +109,9 @@ def test_eval_tells_network_error_from_tracking_noise(tiny_run, small_actor, tmp
         np.save(shot_dir / "vertices_clean.npy", targets - noise)
         if 'split = "val"' in (shot_dir / "shot.toml").read_text():
             val_noise.append(noise)
-    figures = evaluate_run(run, actor_dir=actor, log=lambda *_: None)
+    # another actor_dir than the run's own: its report goes where it is told, never over the run's report
+    report_dir = tmp_path / "report"
+    figures = evaluate_run(run, actor_dir=actor, log=lambda *_: None, out_dir=report_dir)
     mask = read_card(run / "model.onnx").mask.astype(bool)
     noise = np.concatenate(val_noise)[:, mask]
     expected_mm = 10.0 * np.sqrt(np.mean(np.sum(noise.astype(np.float64) ** 2, axis=2)))
@@ -117,7 +119,7 @@ def test_eval_tells_network_error_from_tracking_noise(tiny_run, small_actor, tmp
     assert abs(vs_clean["target_noise_rmse_mm"] - expected_mm) < 1e-3
     assert vs_clean["rmse_mm"] != figures["rmse_mm"]
     assert set(vs_clean["region_rmse_mm"]) == set(figures["region_rmse_mm"])
-    assert "tracked targets vs truth (tracking noise)" in (run / "report.md").read_text()
+    assert "tracked targets vs truth (tracking noise)" in (report_dir / "report.md").read_text()
     assert "vs_clean" not in evaluate_run(tiny_run, log=lambda *_: None)  # no truth, no such figures
 
 
