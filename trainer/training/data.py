@@ -16,6 +16,7 @@ from trainer.actordir.actor import count_frames_to_decode
 from trainer.training.dataset import FrameSet, load_split
 from trainer.training.networks import ConvFaceNet
 from trainer.training.options import TrainOptions
+from trainer.training.precision import use_bf16
 
 
 class FitError(FacecapError, RuntimeError):
@@ -66,7 +67,7 @@ def predict(
 
 
 def autocast(device: torch.device, enabled: bool = True):
-    return torch.autocast(device_type=device.type, dtype=torch.bfloat16, enabled=enabled and device.type == "cuda")
+    return torch.autocast(device_type=device.type, dtype=torch.bfloat16, enabled=use_bf16(device.type, enabled))
 
 
 def to_memory_format(x: torch.Tensor, device: torch.device) -> torch.Tensor:
