@@ -64,7 +64,9 @@ def commit(partial, final) -> None:
 
 
 @contextlib.contextmanager
-def atomic_write(path, mode: str = "wb", permissions: int | None = None, encoding: str | None = None):
+def atomic_write(
+    path, mode: str = "wb", permissions: int | None = None, encoding: str | None = None, errors: str | None = None
+):
     """Open `path.partial` for writing; on clean exit fsync and rename to `path`, on error delete it.
 
     `permissions` (e.g. 0o600 for a secret key) are given to the file as it is created, so it is never
@@ -74,10 +76,10 @@ def atomic_write(path, mode: str = "wb", permissions: int | None = None, encodin
     tmp = partial_path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     if permissions is None:
-        fh = open(tmp, mode, encoding=encoding)
+        fh = open(tmp, mode, encoding=encoding, errors=errors)
     else:
         fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_TRUNC, permissions)
-        fh = os.fdopen(fd, mode, encoding=encoding)
+        fh = os.fdopen(fd, mode, encoding=encoding, errors=errors)
     try:
         yield fh
         fh.flush()

@@ -20,11 +20,18 @@ import numpy as np
 import onnxruntime as ort
 
 from common.atomic import atomic_write
+from formats.cvfiles import is_utf8
 from protocol.model_card import FORMAT_VERSION, PREFIX, ModelCard, ModelCardError
 
 
 class ModelFileError(ModelCardError):
     """The file is missing, not an ONNX model onnxruntime can load, or not a facecap model."""
+
+
+def onnx_source(path) -> str | bytes:
+    """What onnxruntime.InferenceSession is given for a model file: its path, or its bytes where the path is not
+    UTF-8 (onnxruntime's binding refuses such a str with a TypeError; a model has no external data here)."""
+    return str(path) if is_utf8(path) else Path(path).read_bytes()
 
 
 def read_card(path) -> ModelCard:
@@ -36,7 +43,7 @@ def read_card(path) -> ModelCard:
         options = ort.SessionOptions()
         options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_DISABLE_ALL
         options.log_severity_level = 3
-        session = ort.InferenceSession(str(path), sess_options=options, providers=["CPUExecutionProvider"])
+        session = ort.InferenceSession(onnx_source(path), sess_options=options, providers=["CPUExecutionProvider"])
     except Exception as error:  # onnxruntime raises its own exception types for bad files
         raise ModelFileError(f"{path}: not a loadable ONNX model ({type(error).__name__}: {error})") from None
     return card_from_session(session, path)

@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 import onnxruntime as ort
 
+from formats.model_file import onnx_source
 from solver_node.backends.base import (
     INPUT_NAME,
     OUTPUT_COEFFS,
@@ -72,7 +73,9 @@ def provider_entries(providers: list[str], model_path: Path, max_batch: int = 25
     entries = []
     for name in providers:
         if name == PROVIDER_NAMES["tensorrt"]:
-            meta = ort.InferenceSession(str(model_path), providers=["CPUExecutionProvider"]).get_inputs()[0].shape
+            meta = (
+                ort.InferenceSession(onnx_source(model_path), providers=["CPUExecutionProvider"]).get_inputs()[0].shape
+            )
             h, w = meta[2], meta[3]
             cache = model_path.with_name(model_path.name + ".trt-cache")
             entries.append(
@@ -148,7 +151,7 @@ class OrtBackend(Backend):
         self.providers = resolve_providers(provider)
         try:
             self.session = ort.InferenceSession(
-                str(self.path),
+                onnx_source(self.path),
                 sess_options=self.tuning.session_options(),
                 providers=provider_entries(self.providers, self.path, options.max_batch),
             )

@@ -48,7 +48,7 @@ def latin1_root(tmp_path_factory) -> Path:
 def model(latin1_root) -> Path:
     from trainer.training.export import make_test_model
 
-    path = latin1_root.parent / "model.onnx"
+    path = latin1_root / "model.onnx"  # onnxruntime is given the bytes of a file whose path is not UTF-8
     make_test_model(path, tiny_template(), input_hw=INPUT_HW, seed=0, source_size=SOURCE_SIZE, crop=CROP)
     return path
 
@@ -80,8 +80,8 @@ def test_trainer_check(latin1_root):
     assert "OK, actor 'tiny'" in result.stdout
 
 
-def test_trainer_fit(latin1_root, tmp_path):
-    runs = tmp_path / "runs"
+def test_trainer_fit(latin1_root):
+    runs = latin1_root / "runs"  # export, its onnxruntime round trip and eval all under the Latin-1 name
     result = run(
         "trainer.cli",
         "fit",

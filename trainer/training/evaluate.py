@@ -18,7 +18,7 @@ from tqdm import tqdm
 from common.atomic import atomic_write
 from common.names import safe_name
 from common.ownership import FileRecord, OutputRecord, claim_output, input_identity
-from formats.model_file import read_card
+from formats.model_file import onnx_source, read_card
 from protocol.model_card import ModelCard
 from trainer.training import metrics, plots, rig_eval
 from trainer.training.dataset import subsample_indices
@@ -29,7 +29,7 @@ from trainer.training.train import load_data, open_actor
 def open_session(model_path) -> ort.InferenceSession:
     """An onnxruntime session of a model file; a file onnxruntime cannot load is a RunError naming it."""
     try:
-        return ort.InferenceSession(str(model_path), providers=["CPUExecutionProvider"])
+        return ort.InferenceSession(onnx_source(model_path), providers=["CPUExecutionProvider"])
     except (Fail, InvalidArgument, InvalidGraph, InvalidProtobuf, NoSuchFile) as error:
         reason = str(error).split(" : ")[-1].strip()
         raise RunError(f"{model_path}: not a loadable ONNX model ({reason}); rerun `trainer export`") from None
@@ -196,7 +196,8 @@ def evaluate_run(
     figures["plots"] = {k: str(v) for k, v in paths.items()}
     write_json(target / f"eval{suffix}.json", figures)
     report = _report(run_dir, card, figures, records)
-    with atomic_write(target / f"report{suffix}.md", "w") as fh:
+    # a path that is not UTF-8 (a Latin-1 share) is shown as \xNN in the report rather than failing it
+    with atomic_write(target / f"report{suffix}.md", "w", encoding="utf-8", errors="backslashreplace") as fh:
         fh.write(report)
     claim.complete([FileRecord.of(target, target / name) for name in (f"report{suffix}.md", f"eval{suffix}.json")])
     against_truth = ""

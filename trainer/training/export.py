@@ -12,6 +12,7 @@ rejects or whose onnxruntime output differs from torch's by more than 1e-4 cm.
 import copy
 import dataclasses
 import errno
+import io
 import warnings
 from pathlib import Path
 
@@ -24,7 +25,7 @@ from torch import nn
 from common.atomic import commit, fsync_file, named, partial_path
 from common.errors import FacecapError
 from common.ownership import refuse_existing
-from formats.model_file import write_check_frames
+from formats.model_file import onnx_source, write_check_frames
 from formats.rig import ActorRig
 from formats.rigsolve import SolveSettings
 from protocol.model_card import ModelCard
@@ -91,10 +92,11 @@ def export_model(net: ConvFaceNet, card: ModelCard, path, check_batch: int = 2) 
             # eval mode or dropout comes back on for the round-trip check.
             # The legacy TorchScript exporter: for a plain conv stack it gives a clean Conv/Relu/Gemm graph
             # in well under a second, where the dynamo path takes several seconds per export.
+            graph = io.BytesIO()  # in memory: torch's exporter cannot take a path that is not UTF-8
             torch.onnx.export(
                 _UInt8Graph(net).eval(),
                 (example,),
-                str(tmp),
+                graph,
                 dynamo=False,
                 opset_version=OPSET,
                 input_names=["image"],
@@ -102,7 +104,7 @@ def export_model(net: ConvFaceNet, card: ModelCard, path, check_batch: int = 2) 
                 dynamic_axes={"image": {0: "N"}, "vertices": {0: "N"}, "coeffs": {0: "N"}},
                 do_constant_folding=True,
             )
-        model = onnx.load(str(tmp))
+        model = onnx.load_from_string(graph.getvalue())
         del model.metadata_props[:]
         for key, value in card.to_metadata().items():
             model.metadata_props.add(key=key, value=value)
@@ -127,7 +129,7 @@ def _check_round_trip(net: ConvFaceNet, onnx_path: Path, batch: int) -> None:
     h, w = net.input_hw
     rng = np.random.default_rng(12345)
     image = rng.integers(0, 256, size=(batch, 1, h, w), dtype=np.uint8)
-    session = ort.InferenceSession(str(onnx_path), providers=["CPUExecutionProvider"])
+    session = ort.InferenceSession(onnx_source(onnx_path), providers=["CPUExecutionProvider"])
     got_vertices, got_coeffs = session.run(["vertices", "coeffs"], {"image": image})
     with torch.no_grad():
         want_vertices, want_coeffs = (t.numpy() for t in net(torch.from_numpy(image)))

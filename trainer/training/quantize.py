@@ -28,7 +28,7 @@ from onnxruntime.quantization import (
 
 from common.atomic import atomic_path
 from common.ownership import sha256_file
-from formats.model_file import read_card
+from formats.model_file import onnx_source, read_card
 from trainer.training.evaluate import run_onnx
 from trainer.training.metrics import rmse_mm
 from trainer.training.runs import RunError, read_options, write_json
@@ -114,7 +114,7 @@ def quantize_model(float_path, out_path, calibration_images: np.ndarray, keep_ou
 
 
 def _frames_per_s(model_path, images: np.ndarray, repeats: int = 30) -> float:
-    session = ort.InferenceSession(str(model_path), providers=["CPUExecutionProvider"])
+    session = ort.InferenceSession(onnx_source(model_path), providers=["CPUExecutionProvider"])
     frame = np.ascontiguousarray(images[:1])[:, None]
     session.run(None, {"image": frame})
     started = time.perf_counter()
