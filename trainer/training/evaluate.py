@@ -196,9 +196,9 @@ def evaluate_run(
     figures["plots"] = {k: str(v) for k, v in paths.items()}
     write_json(target / f"eval{suffix}.json", figures)
     report = _report(run_dir, card, figures, records)
-    # a path that is not UTF-8 (a Latin-1 share) is shown as \xNN in the report rather than failing it
-    with atomic_write(target / f"report{suffix}.md", "w", encoding="utf-8", errors="backslashreplace") as fh:
-        fh.write(report)
+    with atomic_write(target / f"report{suffix}.md", "wb") as fh:
+        # Paths from a non-UTF-8 file system show escaped in a UTF-8 report, instead of stopping it.
+        fh.write(report.encode("utf-8", "backslashreplace"))
     claim.complete([FileRecord.of(target, target / name) for name in (f"report{suffix}.md", f"eval{suffix}.json")])
     against_truth = ""
     if "vs_clean" in figures:
@@ -209,13 +209,18 @@ def evaluate_run(
         f"PCA floor {figures['pca_floor_rmse_mm']:.3f}){against_truth} over {figures['frames']} frames; "
         + (
             f"rig floor {figures['rig']['rig_floor_rmse_mm']:.3f} mm, rig through the network "
-            f"{figures['rig']['rig_through_network_rmse_mm']:.3f} mm, weight RMSE {figures['rig']['weights_rmse']}; "
+            f"{figures['rig']['rig_through_network_rmse_mm']:.3f} mm, weight RMSE "
+            f"{_number(figures['rig']['weights_rmse'], 4)}; "
             if "rig" in figures
             else ""
         )
         + f"report {target / f'report{suffix}.md'}"
     )
     return figures
+
+
+def _number(value, digits: int) -> str:
+    return "--" if value is None else f"{value:.{digits}f}"
 
 
 def _frame_label(val, index: int) -> str:
