@@ -63,7 +63,8 @@ def describe_solver(control: str, timeout_s: float, curve=None) -> DescribeReply
                 return client.describe()
             except ControlTimeout:
                 if time.monotonic() >= next_note:
-                    log.info("still waiting for the solver at %s (%.0f s left)", control, deadline - time.monotonic())
+                    left_s = max(0.0, deadline - time.monotonic())
+                    log.info("still waiting for the solver at %s (%.0f s left)", control, left_s)
                     next_note += WAIT_NOTE_S
                 if time.monotonic() > deadline:
                     raise ControlTimeout(
