@@ -19,7 +19,8 @@ from pathlib import Path
 
 import numpy as np
 
-from capture_node.takelog import TakeLog, TakeRow, take_dir_name
+from capture_node.takelog import ROWS_DIR, TakeLog, TakeRow, lock_name, take_dir_name
+from common.ownership import OutputLock
 from formats.take import RECORD_HEADER_BYTES, TakeError, TakeWriter
 from protocol import Frame
 from protocol.fields import check_token
@@ -87,6 +88,9 @@ class DayTakes:
         self.source = source
         self.min_free_bytes = min_free_bytes
         self.on_event = on_event or log.info
+        # One node per subject and day: a second one would interleave takes and rows with the first.
+        self._lock = OutputLock(self.day_dir / ROWS_DIR, "capture-node run", lock_name=lock_name(self.subject))
+        self._lock.acquire()
         self.log = TakeLog(self.day_dir, self.subject)
         for row in self.log.recover():
             self.on_event(f"take {row.directory}: {row.error}")
@@ -95,6 +99,7 @@ class DayTakes:
         self._control_lock = threading.Lock()  # one control request at a time
         self._current: _Recording | None = None
         self._last: TakeRow | None = self.log.rows[-1] if self.log.rows else None
+        self._finished_frames = 0
 
     # --- the capture loop's side --------------------------------------------------------------
 
@@ -139,6 +144,11 @@ class DayTakes:
 
     def disk_free_bytes(self) -> int:
         return shutil.disk_usage(self.day_dir).free
+
+    @property
+    def frames_total(self) -> int:
+        """Frames recorded by this node run, every take together (the capture counts' "recorded")."""
+        return self._finished_frames + self.frames
 
     @property
     def frames(self) -> int:
@@ -274,6 +284,7 @@ class DayTakes:
             tc_end=str(current.last_tc) if current.last_tc else "",
             duration_s=round(frames / fps, 3) if fps else 0.0,
         )
+        self._finished_frames += frames
         self.log.put(row)
         self._last = row
         self.on_event(f"take {row.directory} {row.state}: {frames} frames, {row.tc_start} - {row.tc_end}")
@@ -303,9 +314,12 @@ class DayTakes:
         return self.circle(last.slate, last.take, circled)
 
     def close(self) -> TakeRow | None:
-        """The node is stopping: close the take being recorded, if any."""
+        """The node is stopping: close the take being recorded, if any, and let another node have the day."""
         with self._control_lock:
-            return self._finish() if self._current is not None else None
+            try:
+                return self._finish() if self._current is not None else None
+            finally:
+                self._lock.release()
 
     def summary(self) -> dict:
         row = self._live_row() if self._current is not None else self._last

@@ -12,6 +12,7 @@ from pathlib import Path
 import numpy as np
 import onnxruntime as ort
 
+from formats.model_file import onnx_source
 from solver_node.backends.base import (
     INPUT_NAME,
     OUTPUT_COEFFS,
@@ -72,7 +73,9 @@ def provider_entries(providers: list[str], model_path: Path, max_batch: int = 25
     entries = []
     for name in providers:
         if name == PROVIDER_NAMES["tensorrt"]:
-            meta = ort.InferenceSession(str(model_path), providers=["CPUExecutionProvider"]).get_inputs()[0].shape
+            meta = (
+                ort.InferenceSession(onnx_source(model_path), providers=["CPUExecutionProvider"]).get_inputs()[0].shape
+            )
             h, w = meta[2], meta[3]
             cache = model_path.with_name(model_path.name + ".trt-cache")
             entries.append(
@@ -133,9 +136,9 @@ class SessionTuning:
 
 
 def precisions_for(provider: str) -> tuple[str, ...]:
-    """Precisions onnxruntime runs on one provider: the file decides fp32 or int8 on the CPU; TensorRT's
-    engine is built in fp16; CUDA runs the fp32 graph (the QDQ file is a CPU format)."""
-    return {"tensorrt": ("fp16",), "cuda": ("fp32",), "cpu": ("fp32", "int8")}[provider]
+    """Precisions onnxruntime runs on one provider: the file decides fp32 or int8 on the CPU; TensorRT builds its
+    engine in fp16, with the QDQ file's int8 layers in int8; CUDA runs the fp32 graph (QDQ there is emulated)."""
+    return {"tensorrt": ("fp16", "int8"), "cuda": ("fp32",), "cpu": ("fp32", "int8")}[provider]
 
 
 class OrtBackend(Backend):
@@ -148,7 +151,7 @@ class OrtBackend(Backend):
         self.providers = resolve_providers(provider)
         try:
             self.session = ort.InferenceSession(
-                str(self.path),
+                onnx_source(self.path),
                 sess_options=self.tuning.session_options(),
                 providers=provider_entries(self.providers, self.path, options.max_batch),
             )

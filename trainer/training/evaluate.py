@@ -18,18 +18,18 @@ from tqdm import tqdm
 from common.atomic import atomic_write
 from common.names import safe_name
 from common.ownership import FileRecord, OutputRecord, claim_output, input_identity
-from formats.model_file import read_card
+from formats.model_file import onnx_source, read_card
 from protocol.model_card import ModelCard
 from trainer.training import metrics, plots, rig_eval
+from trainer.training.data import load_data, open_actor
 from trainer.training.dataset import subsample_indices
 from trainer.training.runs import RunError, read_metrics, read_options, write_json
-from trainer.training.train import load_data, open_actor
 
 
 def open_session(model_path) -> ort.InferenceSession:
     """An onnxruntime session of a model file; a file onnxruntime cannot load is a RunError naming it."""
     try:
-        return ort.InferenceSession(str(model_path), providers=["CPUExecutionProvider"])
+        return ort.InferenceSession(onnx_source(model_path), providers=["CPUExecutionProvider"])
     except (Fail, InvalidArgument, InvalidGraph, InvalidProtobuf, NoSuchFile) as error:
         reason = str(error).split(" : ")[-1].strip()
         raise RunError(f"{model_path}: not a loadable ONNX model ({reason}); rerun `trainer export`") from None
