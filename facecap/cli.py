@@ -222,7 +222,9 @@ def record(
     if not result.frames_added:
         raise PeerUnavailable(f"no frame arrived from {connect}; {out_dir} left as it was")
     click.echo(
-        f"recorded {result.frames} frames to {result.cache_path} (gaps {result.sequence_gaps}, "
+        f"recorded {result.frames_added} frames"
+        + (f", {result.frames} in all," if result.frames != result.frames_added else "")
+        + f" to {result.cache_path} (gaps {result.sequence_gaps}, "
         f"restarts {result.restarts}, latency p50 {result.latency_ms_p50:.1f} ms p99 {result.latency_ms_p99:.1f} ms)"
     )
 

@@ -114,6 +114,7 @@ def test_facecap_record_never_destroys_an_earlier_recording(model_path, tmp_path
         subscribed(more, publish)
         feed.sending.set()
         assert wait_exit(more, 60) == 0, more.log_tail(20)
+        assert "recorded 6 frames, 16 in all," in log_text(more), more.log_tail(5)
         feed.sending.clear()
     finally:
         stop(first, solver)
