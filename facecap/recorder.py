@@ -30,6 +30,7 @@ from protocol.sockets import ControlClient, ControlTimeout, Subscriber
 from protocol.vertices import decode_vertices
 
 log = logging.getLogger("facecap.recorder")
+WAIT_NOTE_S = 10.0  # how often a recorder still waiting for its peer says so
 
 
 class RecorderError(OutputError, OSError):
@@ -54,11 +55,16 @@ class RecorderResult:
 def describe_solver(control: str, timeout_s: float, curve=None) -> DescribeReply:
     """Ask until the solver answers (it may still be loading its model) or timeout_s passes."""
     deadline = time.monotonic() + timeout_s
+    log.info("waiting for the solver's describe answer at %s (up to %g s)", control, timeout_s)
+    next_note = time.monotonic() + WAIT_NOTE_S
     with ControlClient(control, timeout_ms=1000, curve=curve) as client:
         while True:
             try:
                 return client.describe()
             except ControlTimeout:
+                if time.monotonic() >= next_note:
+                    log.info("still waiting for the solver at %s (%.0f s left)", control, deadline - time.monotonic())
+                    next_note += WAIT_NOTE_S
                 if time.monotonic() > deadline:
                     raise ControlTimeout(
                         f"{control}: no describe answer within {timeout_s:g} s; is the solver running?"
@@ -82,12 +88,16 @@ def record_stream(
     progress=None,
     overwrite: bool = False,
     append: bool = False,
+    on_ready=None,
 ) -> RecorderResult:
     """Record until `frames` frames arrived, no data came for idle_stop_s after the first, or SIGINT/SIGTERM.
 
     An earlier recording in out_dir is refused unless `overwrite` (replace it) or `append` (add to it: same
     model only). Everything is recorded under partial names and put in place at the end, so a run that
     receives nothing, or fails, leaves an earlier recording as it was.
+
+    `on_ready()` is called once, when the subscription has reached the solver (its first heartbeat or
+    frame arrived): from then on no frame the solver publishes is lost to the subscription handshake.
     """
     out_dir = Path(out_dir)
     with OutputLock(out_dir, "facecap record"):
@@ -95,7 +105,9 @@ def record_stream(
         describe = describe_solver(control, describe_timeout_s, curve)
         if earlier is not None:
             _check_same_model(out_dir, earlier, describe)
-        return _record(connect, out_dir, describe, earlier, encoding, frames, idle_stop_s, curve, fps, progress)
+        return _record(
+            connect, out_dir, describe, earlier, encoding, frames, idle_stop_s, curve, fps, progress, on_ready
+        )
 
 
 def _earlier_recording(out_dir: Path, overwrite: bool, append: bool) -> dict | None:
@@ -132,7 +144,7 @@ def _check_same_model(out_dir: Path, earlier: dict, describe: DescribeReply) -> 
         )
 
 
-def _record(connect, out_dir: Path, describe, earlier, encoding, frames, idle_stop_s, curve, fps, progress):
+def _record(connect, out_dir: Path, describe, earlier, encoding, frames, idle_stop_s, curve, fps, progress, on_ready):
     vertex_count = describe.rest.shape[0]
     stop = {"now": False}
 
@@ -156,11 +168,20 @@ def _record(connect, out_dir: Path, describe, earlier, encoding, frames, idle_st
     topic = f"verts/{encoding}"
     last_data_s = None
     finished = False
+    next_note_s = time.monotonic() + WAIT_NOTE_S
     try:
         with Subscriber(connect, topics=[topic], latest_only=False, curve=curve) as sub:
             while not stop["now"] and (frames is None or len(seqs) < frames):
                 got = sub.recv_with_bytes(timeout_ms=200)
                 now_s = time.monotonic()
+                if on_ready is not None and (got is not None or sub.stats.heartbeats):
+                    on_ready()
+                    on_ready = None
+                if got is None and last_data_s is None and now_s >= next_note_s:
+                    log.info(
+                        "waiting for the first %s frame on %s; is a capture node feeding the solver?", topic, connect
+                    )
+                    next_note_s = now_s + WAIT_NOTE_S
                 if got is None:
                     if idle_stop_s is not None and last_data_s is not None and now_s - last_data_s > idle_stop_s:
                         break
