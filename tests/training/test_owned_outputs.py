@@ -45,7 +45,7 @@ def test_eval_of_another_actor_never_replaces_the_runs_report(run, small_actor, 
 
     result = CliRunner().invoke(trainer, ["eval", str(run), str(other)])
     assert result.exit_code == 0, result.output
-    assert "is not the actor this run trained on" in result.output
+    assert "is actor 'otheractor', not 'testactor' this run trained on" in result.output
     assert (run / "report.md").read_bytes() == report and (run / "eval.json").read_bytes() == figures
     elsewhere = (run / "eval-otheractor" / "report.md").read_text()
     assert "evaluated on actor `otheractor`" in elsewhere

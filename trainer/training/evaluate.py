@@ -17,7 +17,7 @@ from tqdm import tqdm
 
 from common.atomic import atomic_write
 from common.names import safe_name
-from common.ownership import FileRecord, OutputRecord, claim_output, input_identity
+from common.ownership import FileRecord, OutputRecord, claim_output
 from formats.model_file import read_card
 from protocol.model_card import ModelCard
 from trainer.training import metrics, plots, rig_eval
@@ -127,18 +127,17 @@ def evaluate_run(
     if not model_path.is_file():
         raise RunError(f"{model_path}: not found; run `trainer export {run_dir}` first")
     options, stored_actor_dir = read_options(run_dir)
-    own_actor = actor_dir is None or Path(actor_dir).resolve() == Path(stored_actor_dir).resolve()
     actor_dir = actor_dir or stored_actor_dir
     card = read_card(model_path)
     actor = open_actor(actor_dir)
     suffix = "" if model == "model.onnx" else "-" + Path(model).stem
-    target = _report_dir(run_dir, actor, own_actor, out_dir, stored_actor_dir, log)
+    # The run's report is of the actor its network learned (a copy or a re-tracked version of that actor_dir
+    # is the same actor); another actor's numbers never go there.
+    target = _report_dir(run_dir, actor, actor.name == card.actor, out_dir, card.actor, log)
     claim = claim_output(
         target,
         f"report{suffix}",
-        OutputRecord(
-            "trainer eval", actor=actor.name, input_digest=input_identity(actor_dir), options={"model": model}
-        ),
+        OutputRecord("trainer eval", actor=actor.name, options={"model": model}),
         paths=[] if target == run_dir else [target / f"report{suffix}.md", target / f"eval{suffix}.json"],
         overwrite=overwrite,
     )
@@ -232,15 +231,20 @@ def _front_triangles(rest: np.ndarray, triangles: np.ndarray) -> np.ndarray:
     return tri[facing] if facing.sum() > len(tri) // 4 else tri
 
 
-def _report_dir(run_dir: Path, actor, own_actor: bool, out_dir, stored_actor_dir, log) -> Path:
+def _printable(path) -> str:
+    """A path that may hold undecodable bytes (a Latin-1 share), as text that can be written and printed."""
+    return str(path).encode("utf-8", "backslashreplace").decode("utf-8")
+
+
+def _report_dir(run_dir: Path, actor, own_actor: bool, out_dir, trained_actor: str, log) -> Path:
     if out_dir is not None:
         return Path(out_dir)
     if own_actor:
         return run_dir
     target = run_dir / f"eval-{safe_name(actor.name)}"
     log(
-        f"eval: {actor.path} is not the actor this run trained on ({stored_actor_dir}); its report goes to {target}, "
-        f"the run's own report stays as it is"
+        f"eval: {_printable(actor.path)} is actor {actor.name!r}, not {trained_actor!r} this run trained on; its "
+        f"report goes to {_printable(target)}, the run's own report stays as it is"
     )
     return target
 
@@ -250,7 +254,7 @@ def _report(run_dir: Path, card: ModelCard, f: dict, records: list[dict]) -> str
         f"# {run_dir.name}",
         "",
         f"Model `{f['model']}` ({card.quantization}), actor `{card.actor}`, evaluated on actor `{f['actor']}` "
-        f"(`{f['actor_dir']}`), "
+        f"(`{_printable(f['actor_dir'])}`), "
         f"input {card.input_hw[0]}x{card.input_hw[1]}, {card.vertex_count} vertices "
         f"({f['animated_vertices']} animated), {f['frames']} validation frames.",
         "",
