@@ -3,10 +3,12 @@
 resume of the same model continues to the result an uninterrupted run gives. An int8 model calibrated from
 another network is refused even though topology and sizes agree."""
 
+import json
 import os
 import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -23,6 +25,7 @@ from tests.solver.test_batch import checkpointed_frames, write_video
 from tests.waiting import wait_until
 
 REPO = Path(__file__).resolve().parents[2]
+FRAMES = 3000  # long enough that the run is still solving when the test kills it after its first checkpoint
 
 
 @pytest.fixture(scope="module")
@@ -62,7 +65,7 @@ def batch_command(model_path, video, out, *extra):
     ]
 
 
-def run(command, timeout=180):
+def run(command, timeout=300):
     return subprocess.run(
         command, cwd=REPO, env={**os.environ, "PYTHONPATH": str(REPO)}, capture_output=True, text=True, timeout=timeout
     )
@@ -109,10 +112,17 @@ def test_another_models_finished_cache_is_refused_unless_overwrite(model, other_
         solve_inputs(model, [video], out, batch_size=4, progress=False)
 
 
+def lock_owner_pid(out: Path) -> int | None:
+    try:
+        return json.loads((out / LOCK_NAME).read_text())["pid"]
+    except (FileNotFoundError, ValueError, KeyError):
+        return None
+
+
 def test_second_writer_refused_other_model_refused_then_resume_equals_uninterrupted(
     tiny_model, model, other_seed_model, tmp_path
 ):
-    video = write_video(tmp_path / "long.mp4", face_like_frames(1500, model.card.source_size, seed=4))
+    video = write_video(tmp_path / "long.mp4", face_like_frames(FRAMES, model.card.source_size, seed=4))
     out = tmp_path / "out"
     first = subprocess.Popen(
         batch_command(tiny_model[0], video, out),
@@ -122,30 +132,39 @@ def test_second_writer_refused_other_model_refused_then_resume_equals_uninterrup
         stderr=subprocess.PIPE,
     )
     try:
-        wait_until(lambda: checkpointed_frames(out, "long") > 0 or first.poll() is not None, 60, "the first checkpoint")
+        wait_until(lambda: lock_owner_pid(out) == first.pid or first.poll() is not None, 60, "the first run's lock")
         first.send_signal(signal.SIGSTOP)  # paused, it still holds the folder's lock
-        assert first.poll() is None, first.stderr.read().decode()[-800:]
         second = run(batch_command(tiny_model[0], video, out))
         assert second.returncode == ExitCode.CONFLICT, second.stderr[-800:]
-        assert f"another run is writing here: pid {first.pid} on host" in second.stderr
-        assert "Traceback" not in second.stderr
+        assert f"another run is writing here: pid {first.pid} on host" in second.stderr, second.stderr[-800:]
+        assert "Traceback" not in second.stderr, second.stderr[-2000:]
+        # Let it run in short slices (the tiny network solves thousands of frames a second) until its first
+        # checkpoint is on disk, then kill it while it is stopped: it cannot race to the end meanwhile.
+        deadline = time.monotonic() + 120
+        while checkpointed_frames(out, "long") == 0 and time.monotonic() < deadline:
+            first.send_signal(signal.SIGCONT)
+            time.sleep(0.02)
+            first.send_signal(signal.SIGSTOP)
+        assert checkpointed_frames(out, "long") > 0, "no checkpoint within 120 s"
+        first.kill()  # like a power cut: no goodbye, the lock file stays
+        assert first.wait(10) == -signal.SIGKILL, "the first run finished before it could be killed"
     finally:
         first.kill()
         first.wait(10)
     stopped_at = checkpointed_frames(out, "long")
-    assert 0 < stopped_at < 1500 and (out / LOCK_NAME).exists()  # a dead owner's lock file stays behind
+    assert 0 < stopped_at < FRAMES and (out / LOCK_NAME).exists()
 
     other = run(batch_command(other_seed_model, video, out))
     assert other.returncode == ExitCode.CONFLICT, other.stderr[-800:]
     assert sha256_file(tiny_model[0])[:12] in other.stderr and sha256_file(other_seed_model)[:12] in other.stderr
-    assert "--overwrite" in other.stderr and "Traceback" not in other.stderr
+    assert "--overwrite" in other.stderr and "Traceback" not in other.stderr, other.stderr[-2000:]
     assert f"taking over the lock left by pid {first.pid}" in other.stderr  # the killed run's lock, said so
 
     resumed = run(batch_command(tiny_model[0], video, out))
     assert resumed.returncode == 0, resumed.stderr[-2000:]
-    assert f"resuming after frame {stopped_at} of 1500" in resumed.stderr
-    reference = solve_inputs(model, [video], tmp_path / "reference", batch_size=4, formats=["pc2"], progress=False)
-    assert reference[0].frames == 1500
+    assert f"resuming after frame {stopped_at} of {FRAMES}" in resumed.stderr, resumed.stderr[-2000:]
+    uninterrupted = run(batch_command(tiny_model[0], video, tmp_path / "reference"))  # the same command, never killed
+    assert uninterrupted.returncode == 0, uninterrupted.stderr[-2000:]
     np.testing.assert_array_equal(read_pc2(out / "long.pc2"), read_pc2(tmp_path / "reference" / "long.pc2"))
     assert not (out / LOCK_NAME).exists()
 
