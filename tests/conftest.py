@@ -2,9 +2,9 @@
 
 import os
 
-os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
+import pytest
 
-import pytest  # noqa: E402
+os.environ.setdefault("PYOPENGL_PLATFORM", "egl")
 
 
 @pytest.fixture(autouse=True, scope="session")
@@ -13,3 +13,15 @@ def _private_cache_dir(tmp_path_factory):
     for this process and every node it starts."""
     os.environ["FACECAP_CACHE_DIR"] = str(tmp_path_factory.mktemp("facecap-cache"))
     yield
+
+
+@pytest.fixture(scope="session")
+def ray_cluster():
+    """A real local Ray cluster (a head and a second node process on loopback) shared by the farm tests."""
+    from tests.solver.ray_cluster import LocalCluster
+
+    local = LocalCluster()
+    try:
+        yield local
+    finally:
+        local.shutdown()

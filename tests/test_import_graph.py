@@ -6,7 +6,7 @@ Read from the source by tests.import_graph (nothing is imported). A failure name
 
 import sys
 
-from tests.import_graph import PACKAGES, ROOT, all_imports, project_imports
+from tests.import_graph import PACKAGES, ROOT, all_imports, cycles, module_edges, project_imports
 
 NODES = {"capture_node", "solver_node", "viewer"}
 BELOW_NODES = {"common", "protocol", "formats"}
@@ -29,6 +29,9 @@ THIRD_PARTY = {
     "formats": {"av", "cv2", "numpy", "onnxruntime", "pxr"},
 }
 NEVER_IN_NODES = {"torch"}  # the live nodes run on machines without it
+# Ray (the `farm` extra) only where the farm lives, and there only inside functions (LAZY_THIRD_PARTY), so
+# `solver-node online | batch` import and run on machines without it.
+RAY_ONLY_UNDER = ("solver_node/farm/", "bench/")
 # Optional heavy dependencies a machine may lack: the only third-party imports allowed inside functions.
 LAZY_THIRD_PARTY = {"torch", "pxr", "depthai", "openvino", "ray", "bpy", "sounddevice"}
 # Function-level imports of our own modules, each with its reason. Anything else goes at the top.
@@ -51,9 +54,6 @@ LAZY_OWN = {
     ("bench/gpu.py", "trainer.training.export"): "torch",
     ("bench/gpu.py", "trainer.training.networks"): "torch",
     ("bench/gpu.py", "trainer.training.quantize"): "torch",
-    # `trainer fit` still exports and evaluates (a cycle in trainer.training; issue 11 item 4 removes it).
-    ("trainer/training/train.py", "trainer.training.evaluate"): "fit -> export/eval cycle",
-    ("trainer/training/train.py", "trainer.training.export"): "fit -> export/eval cycle",
 }
 
 
@@ -79,6 +79,14 @@ def third_party_violations(root=ROOT) -> list[str]:
         if i.importer in NODES and top in NEVER_IN_NODES:
             bad.append(f"{i.source}:{i.line}: live node {i.importer} imports {i.module}")
     return bad
+
+
+def ray_violations(root=ROOT) -> list[str]:
+    return [
+        f"{i.source}:{i.line}: {i.module} imported outside {list(RAY_ONLY_UNDER)}"
+        for i in all_imports(root)
+        if i.module.split(".")[0] == "ray" and not str(i.source).startswith(RAY_ONLY_UNDER)
+    ]
 
 
 def nested_violations(root=ROOT) -> list[str]:
@@ -112,9 +120,39 @@ def test_low_layers_import_only_their_third_party_packages():
     assert not bad, "\n".join(bad)
 
 
+def test_ray_is_imported_only_by_the_farm():
+    bad = ray_violations()
+    assert not bad, "\n".join(bad)
+
+
 def test_imports_sit_at_the_top_unless_listed():
     bad = nested_violations()
     assert not bad, "\n".join(bad)
+
+
+def test_no_module_imports_itself_back():
+    """Module edges, top-level and function-level imports alike, form no cycle anywhere; in trainer.training
+    train, export, evaluate and quantize share trainer.training.data and none imports another back."""
+    edges = module_edges()
+    assert "trainer.training.data" in edges["trainer.training.export"]
+    assert not edges["trainer.training.train"] & {"trainer.training.export", "trainer.training.evaluate"}
+    loops = cycles(edges)
+    assert not loops, "module import cycles: " + "; ".join(" -> ".join(loop) for loop in loops)
+
+
+def test_the_cycle_finder_finds_a_cycle_through_a_function_level_import(tmp_path):
+    (tmp_path / "trainer" / "training").mkdir(parents=True)
+    for package in PACKAGES:
+        (tmp_path / package).mkdir(exist_ok=True)
+    (tmp_path / "trainer" / "training" / "__init__.py").write_text("")
+    (tmp_path / "trainer" / "training" / "train.py").write_text(
+        "from trainer.training import data\n\n\ndef fit():\n    from trainer.training.export import export_run\n"
+    )
+    (tmp_path / "trainer" / "training" / "export.py").write_text("from trainer.training.train import predict\n")
+    (tmp_path / "trainer" / "training" / "data.py").write_text("import numpy\n")
+    assert cycles(module_edges(tmp_path, "trainer.training")) == [
+        ["trainer.training.export", "trainer.training.train", "trainer.training.export"]
+    ]
 
 
 def test_the_lazy_list_holds_no_stale_entry():
@@ -130,6 +168,7 @@ def test_each_rule_names_the_file_and_line_of_a_breach(tmp_path):
         "import numpy\n\n\ndef synth():\n    from trainer.actordir import load_actor\n    import cv2\n"
     )
     (tmp_path / "formats" / "mesh.py").write_text("import torch\nfrom solver_node.model import SolverModel\n")
+    (tmp_path / "solver_node" / "batch.py").write_text("def farm():\n    import ray\n")
     assert sorted(edge_violations(tmp_path)) == [
         "capture_node/sources.py:5: capture_node imports trainer.actordir; capture_node may import only "
         "['common', 'formats', 'protocol']",
@@ -138,6 +177,7 @@ def test_each_rule_names_the_file_and_line_of_a_breach(tmp_path):
     assert third_party_violations(tmp_path) == [
         "formats/mesh.py:1: formats imports torch (allowed: ['av', 'cv2', 'numpy', 'onnxruntime', 'pxr'])"
     ]
+    assert ray_violations(tmp_path) == ["solver_node/batch.py:2: ray imported outside ['solver_node/farm/', 'bench/']"]
     assert nested_violations(tmp_path) == [
         "capture_node/sources.py:5: `trainer.actordir` imported inside a function; move it to the top",
         "capture_node/sources.py:6: `cv2` imported inside a function; only "
