@@ -61,7 +61,7 @@ def batch_command(model_path, video, out, *extra):
         "--no-progress",
         "--threads",
         "1",
-        # the references are onnxruntime fp32 in this process, compared bit for bit (auto may pick OpenVINO)
+        # one backend for every run compared bit for bit, whatever a measured (cached) auto choice would pick
         "--provider",
         "cpu",
         "--precision",
