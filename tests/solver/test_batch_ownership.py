@@ -61,6 +61,11 @@ def batch_command(model_path, video, out, *extra):
         "--no-progress",
         "--threads",
         "1",
+        # one backend for every run compared bit for bit, whatever a measured (cached) auto choice would pick
+        "--provider",
+        "cpu",
+        "--precision",
+        "fp32",
         *extra,
     ]
 
