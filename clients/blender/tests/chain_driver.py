@@ -29,7 +29,8 @@ from protocol import DescribeReply, Header, Rig, RigTarget, RigWeights, Timecode
 from protocol.curve import CurveServer, generate_keypair
 from protocol.sockets import ControlClient, ControlServer, Publisher, Subscriber
 from protocol.vertices import decode_vertices
-from tests.e2e.chain import free_port, solver_stats, start, start_solver, stop, tcp, wait_exit
+from tests.e2e.chain import solver_stats, start, start_solver, stop, wait_exit
+from tests.ports import free_port, tcp
 from trainer.actordir import load_actor
 from trainer.synth.actor import synthesize_actor
 from trainer.training.export import make_test_model
